@@ -1,0 +1,97 @@
+"""First-order sliding mode control of the decoupled channels (paper §4, DESIGN.md item 11).
+
+Per channel, with the tracking error e = y - y_ref (output units):
+
+    s = lambda e + e'                       (sliding surface)
+    v = -lambda e' - k sigma(s / eps) + y_ref''
+
+sigma is ``sign`` (the paper), ``tanh``, ``sat`` (boundary layer, clip to [-1, 1]) or
+``smooth`` (z / (|z| + 1)). On the decoupled plant y'' = v this gives s' = -k sigma(s/eps):
+with ``sign`` the surface is reached at t = |s(0)| / k, then e decays as exp(-lambda t).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._validation import check_positive, check_shape, is_concrete
+
+SWITCHING = ("sign", "tanh", "sat", "smooth")
+
+
+def switch(kind: str, z: jax.Array) -> jax.Array:
+    """The switching function sigma(z) named by ``kind`` (see ``SWITCHING``)."""
+    if kind == "sign":
+        return jnp.sign(z)
+    if kind == "tanh":
+        return jnp.tanh(z)
+    if kind == "sat":
+        return jnp.clip(z, -1.0, 1.0)
+    if kind == "smooth":
+        return z / (jnp.abs(z) + 1.0)
+    raise ValueError(f"switching must be one of {SWITCHING}, got {kind!r}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SMCGains:
+    """Sliding mode gains, one entry per channel [joint, mode 1, mode 2, ...].
+
+    Attributes:
+        lam: surface slope lambda_i [1/s] (> 0).
+        k: switching gain k_i [output unit / s^2]: m/s^2 of tip arc for the joint,
+            m/s^2 of modal tip displacement for the modes (> 0).
+        eps: boundary-layer width eps_i [output unit / s] (> 0); unused by ``sign``.
+    """
+
+    lam: jax.Array
+    k: jax.Array
+    eps: jax.Array
+
+    @classmethod
+    def paper(cls, n_modes: int = 2, *, rate: float = 1000.0, dtype: Any = None) -> SMCGains:
+        """The paper's gains: lambda = 10 everywhere, k = [10, 0.1, 0.01] (§5.1, §5.2).
+
+        The paper uses ``sign`` and gives no eps; for the smooth switchings jaxflex takes
+        eps = k / rate, i.e. a boundary layer of time constant 1/rate (1 ms by default).
+        Extra modes (n_modes > 2) continue k by a factor 0.1 per mode.
+        """
+        dtype = dtype or jnp.result_type(float)
+        k = np.array([10.0] + [0.1 * 0.1**i for i in range(n_modes)])
+        lam = np.full(1 + n_modes, 10.0)
+        return cls.create(lam, k, k / rate, dtype=dtype)
+
+    @classmethod
+    def create(cls, lam: Any, k: Any, eps: Any, *, dtype: Any = None) -> SMCGains:
+        """Gains from array-likes; scalars are broadcast to the length of the others."""
+        dtype = dtype or jnp.result_type(float)
+        n = max(np.size(lam), np.size(k), np.size(eps))
+        return cls(*(jnp.broadcast_to(jnp.asarray(g, dtype=dtype), (n,)) for g in (lam, k, eps)))
+
+    def validate(self, n_channels: int | None = None) -> None:
+        """Raise ``ValueError`` for wrong shapes or non-positive / non-finite gains."""
+        if n_channels is not None:
+            for name in ("lam", "k", "eps"):
+                check_shape(f"gains.{name}", getattr(self, name), (n_channels,))
+        if is_concrete(self):
+            for name in ("lam", "k", "eps"):
+                check_positive(f"gains.{name}", getattr(self, name))
+
+
+def sliding_surface(gains: SMCGains, e: jax.Array, e_dot: jax.Array) -> jax.Array:
+    """s = lambda e + e' per channel."""
+    return gains.lam * e + e_dot
+
+
+def control_law(
+    gains: SMCGains, e: jax.Array, e_dot: jax.Array, switching: str = "tanh", y_ref_ddot: jax.Array | float = 0.0
+) -> tuple[jax.Array, jax.Array]:
+    """Decoupled-channel command v = -lambda e' - k sigma(s/eps) + y_ref''; returns (v, s)."""
+    s = sliding_surface(gains, e, e_dot)
+    v = -gains.lam * e_dot - gains.k * switch(switching, s / gains.eps) + y_ref_ddot
+    return v, s

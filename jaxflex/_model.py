@@ -1,0 +1,176 @@
+"""Modal model of the manipulator with PZT actuators (paper §2.1–2.3, DESIGN.md items 3–9).
+
+Generalised coordinates q = [theta, a_1, ..., a_n], inputs u = [u_m, u_p^1, ..., u_p^p].
+
+    M q'' + H q' + (K + Kp) q = f u
+
+    M  = [[J_m + rho S L^3/3,  rho S int(phi_j r)],
+          [rho S int(phi_i r), rho S int(phi_i phi_j)]]          (item 4: no extra r)
+    K  = blockdiag(0, E I int(phi_i'' phi_j''))                 (item 5: the square)
+    Kp = blockdiag(0, sum_n E_c W_c t_c t_b^2 / 4 int_patch(phi_i'' phi_j''))   (item 6)
+    H  = diag(B_m, 2 xi_i m_ii omega_i)
+    f  = [[k_m, 0], [0, f_p]],  f_p[i, n] = -sgn(z_c) d31 E_c W_c t_b / 2 int_patch(Xi_c phi_i'')
+
+State x = [q, q'];  x' = A x + B u,  y = C x  with  y = [L theta, phi_1(L) a_1, ...].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _fem
+from ._params import LinkParams
+from ._validation import check_shape
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """The linear modal model of the link; every field is an array leaf.
+
+    Attributes:
+        omega: clamped-free angular frequencies [rad/s], shape (n_modes,).
+        phi_tip: phi_i(L) [-], shape (n_modes,) (|phi_i(L)| = 2 with int phi^2 = L).
+        M: mass matrix, (1+n_modes)^2 [kg m^2, kg m, kg].
+        K: beam stiffness (no PZT), (1+n_modes)^2 [N/m on the modal block].
+        Kp: PZT passive stiffness, (1+n_modes)^2.
+        H: viscous damping, (1+n_modes)^2.
+        f: input matrix (1+n_modes, 1+n_patches): k_m at [0, 0] [N m/V], PZT forces [N/V].
+        A, B, C: state space, x = [theta, a, theta', a'], y = [L theta, phi_i(L) a_i].
+        nodal: nodal vectors of the mode shapes (with the clamped hub dofs).
+        length: beam length L [m].
+    """
+
+    omega: jax.Array
+    phi_tip: jax.Array
+    M: jax.Array
+    K: jax.Array
+    Kp: jax.Array
+    H: jax.Array
+    f: jax.Array
+    A: jax.Array
+    B: jax.Array
+    C: jax.Array
+    nodal: jax.Array
+    length: jax.Array
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.omega.shape[-1])
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.f.shape[-1])
+
+    @property
+    def n_outputs(self) -> int:
+        return int(self.C.shape[-2])
+
+    @property
+    def n_states(self) -> int:
+        return int(self.A.shape[-1])
+
+    def mode_shape(self, r: jax.Array, derivative: int = 0) -> jax.Array:
+        """phi_i(r), phi_i'(r) or phi_i''(r) (derivative 0, 1, 2); shape (*r.shape, n_modes).
+
+        ``r`` in metres from the hub, 0 <= r <= L. Units: phi is dimensionless,
+        phi' in 1/m, phi'' in 1/m^2.
+        """
+        return _fem.evaluate(self.nodal, self.length, r, derivative)
+
+    def tip_displacement(self, x: jax.Array) -> jax.Array:
+        """Total tip displacement d(L) = L theta + sum_i phi_i(L) a_i [m] of state(s) x."""
+        n = 1 + self.n_modes
+        return jnp.asarray(x)[..., :n] @ self.C.sum(axis=0)[:n]
+
+
+def build_model(
+    params: LinkParams,
+    n_elements: int = 40,
+    n_modes: int = 2,
+    *,
+    pzt_cross_stiffness: bool = True,
+) -> Model:
+    """Build the modal model of the paper from physical parameters.
+
+    Args:
+        params: physical parameters (``LinkParams.paper()`` for the default preset).
+        n_elements: number of Hermite beam elements (>= 2 * n_modes, default 40).
+        n_modes: number of flexible modes kept, 1 to 4 (default 2, the paper's choice).
+        pzt_cross_stiffness: full PZT stiffness matrix (default). ``False`` keeps only its
+            diagonal, the paper's orthogonality assumption (DESIGN.md item 6).
+
+    Returns:
+        A ``Model``. Pure JAX: works under ``jit`` (``n_elements``, ``n_modes`` and the flag
+        are static), ``vmap`` over a batch of ``params`` and ``grad`` with respect to them.
+
+    Example:
+        >>> model = build_model(LinkParams.paper())
+        >>> model.omega  # rad/s, about [84.5, 529.7]
+    """
+    if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= 4:
+        raise ValueError(f"n_modes must be an integer from 1 to 4, got {n_modes!r}")
+    if not isinstance(n_elements, (int, np.integer)) or n_elements < max(4, 2 * n_modes):
+        raise ValueError(
+            f"n_elements must be an integer >= {max(4, 2 * n_modes)} (for n_modes={n_modes}), got {n_elements!r}"
+        )
+    if not isinstance(params, LinkParams):
+        raise TypeError(f"params must be a LinkParams, got {type(params).__name__}")
+    check_shape("LinkParams.xi", params.xi, (n_modes,))
+    n_p = np.shape(params.r_s)[-1] if np.ndim(params.r_s) == 1 else None
+    if n_p is None:
+        raise ValueError(
+            f"LinkParams.r_s must be a 1-D array of patch starts, got shape {np.shape(params.r_s)} "
+            "(vmap over a batch of parameter sets instead of passing the batch)"
+        )
+    for name in ("L", "rho", "E", "S", "I", "J_m", "B_m", "k_m"):
+        check_shape(f"LinkParams.{name}", getattr(params, name), ())
+    params.validate()
+    return _build(params, n_elements, n_modes, pzt_cross_stiffness)
+
+
+def _build(p: LinkParams, n_elements: int, n_modes: int, pzt_cross_stiffness: bool) -> Model:
+    dtype = jnp.result_type(p.rho)
+    rho_s = p.rho * p.S
+    ei = p.E * p.I
+    omega, nodal, m_red, k_red = _fem.clamped_free_modes(n_elements, n_modes, rho_s, ei, p.L)
+    v = nodal[2:]
+    m_modal = v.T @ m_red @ v  # rho S int(phi_i phi_j) — diagonal up to round-off
+    k_modal = v.T @ k_red @ v  # E I int(phi_i'' phi_j'')
+    moment = rho_s * _fem.integrate_moment(nodal, p.L)  # rho S int(phi_i r)
+
+    # PZT patches: curvature integrals over each patch (vmapped over patches).
+    first, second = jax.vmap(_fem.integrate_curvature, in_axes=(None, None, 0, 0))(nodal, p.L, p.r_s, p.r_e)
+    kp_coef = p.E_c * p.W_c * p.t_c * p.t_b**2 / 4.0  # (n_patches,)
+    kp_modal = jnp.einsum("p,pij->ij", kp_coef, second)
+    if not pzt_cross_stiffness:
+        kp_modal = jnp.diag(jnp.diag(kp_modal))
+    fp_coef = -p.sgn_zc * p.d31 * p.E_c * p.W_c * p.t_b / 2.0 * p.Xi_c  # (n_patches,)
+    f_p = first.T * fp_coef[None, :]  # (n_modes, n_patches)
+
+    n = 1 + n_modes
+    M = jnp.zeros((n, n), dtype)
+    M = M.at[0, 0].set(p.J_m + rho_s * p.L**3 / 3.0)
+    M = M.at[0, 1:].set(moment).at[1:, 0].set(moment)
+    M = M.at[1:, 1:].set(0.5 * (m_modal + m_modal.T))
+    K = jnp.zeros((n, n), dtype).at[1:, 1:].set(0.5 * (k_modal + k_modal.T))
+    Kp = jnp.zeros((n, n), dtype).at[1:, 1:].set(kp_modal)
+    damping = jnp.concatenate([p.B_m[None], 2.0 * p.xi * jnp.diag(m_modal) * omega])
+    H = jnp.diag(damping)
+    n_patches = p.r_s.shape[-1]
+    f = jnp.zeros((n, 1 + n_patches), dtype).at[0, 0].set(p.k_m).at[1:, 1:].set(f_p)
+
+    phi_tip = nodal[-2, :]
+    m_inv_k = jnp.linalg.solve(M, K + Kp)
+    m_inv_h = jnp.linalg.solve(M, H)
+    m_inv_f = jnp.linalg.solve(M, f)
+    eye, zero = jnp.eye(n, dtype=dtype), jnp.zeros((n, n), dtype)
+    A = jnp.block([[zero, eye], [-m_inv_k, -m_inv_h]])
+    B = jnp.concatenate([jnp.zeros((n, 1 + n_patches), dtype), m_inv_f], axis=0)
+    C = jnp.zeros((n, 2 * n), dtype).at[0, 0].set(p.L)
+    C = C.at[jnp.arange(1, n), jnp.arange(1, n)].set(phi_tip)
+    return Model(omega=omega, phi_tip=phi_tip, M=M, K=K, Kp=Kp, H=H, f=f, A=A, B=B, C=C, nodal=nodal, length=p.L)

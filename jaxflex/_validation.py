@@ -1,0 +1,62 @@
+"""Input checks shared by the public API.
+
+Checks run eagerly, at the API boundary, on concrete values only: under ``jit``,
+``vmap`` or ``grad`` the values are tracers and only shapes can be checked. A
+failed check raises ``ValueError`` naming the parameter, its value and the valid
+range, so that a bad input never turns into a NaN trajectory deep inside XLA.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def is_concrete(*values: Any) -> bool:
+    """True when no leaf of ``values`` is a JAX tracer (values can be inspected)."""
+    leaves = jax.tree_util.tree_leaves(values)
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+
+
+def fmt(value: Any) -> str:
+    """Short, readable rendering of a scalar or array value for error messages."""
+    arr = np.asarray(value)
+    if arr.ndim == 0:
+        return f"{arr.item():.6g}"
+    return np.array2string(arr, precision=6, separator=", ", threshold=8)
+
+
+def check_finite(name: str, value: Any) -> None:
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {fmt(value)}")
+
+
+def check_positive(name: str, value: Any, *, allow_zero: bool = False) -> None:
+    """Raise unless every entry of ``value`` is finite and > 0 (>= 0 with allow_zero)."""
+    check_finite(name, value)
+    arr = np.asarray(value, dtype=float)
+    bad = arr < 0 if allow_zero else arr <= 0
+    if np.any(bad):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be {bound}, got {fmt(value)}")
+
+
+def check_range(name: str, value: Any, lo: float, hi: float, *, lo_open=False, hi_open=False) -> None:
+    """Raise unless every entry lies in the interval [lo, hi] (open ends as asked)."""
+    check_finite(name, value)
+    arr = np.asarray(value, dtype=float)
+    below = arr <= lo if lo_open else arr < lo
+    above = arr >= hi if hi_open else arr > hi
+    if np.any(below | above):
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        raise ValueError(f"{name} must lie in {left}{lo:g}, {hi:g}{right}, got {fmt(value)}")
+
+
+def check_shape(name: str, value: Any, shape: tuple[int, ...]) -> None:
+    got = tuple(np.shape(value))
+    if got != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got shape {got}")
