@@ -29,8 +29,13 @@ from ._integrate import RK4_STABILITY_LIMIT as RK4_STABILITY_LIMIT
 from ._integrate import Trajectory as Trajectory
 from ._integrate import closed_loop_jacobian as closed_loop_jacobian
 from ._integrate import max_stable_dt as max_stable_dt
-from ._integrate import settle_time as settle_time
 from ._integrate import simulate as simulate
+from ._metrics import final_error as final_error
+from ._metrics import joint_settle_time as joint_settle_time
+from ._metrics import max_modal_tip as max_modal_tip
+from ._metrics import peak_voltage as peak_voltage
+from ._metrics import reaching_time as reaching_time
+from ._metrics import settle_time as settle_time
 from ._model import Model as Model
 from ._model import build_model as build_model
 from ._params import LinkParams as LinkParams
@@ -50,7 +55,12 @@ __all__ = [
     "closed_loop_jacobian",
     "control_law",
     "decouple",
+    "final_error",
+    "joint_settle_time",
+    "max_modal_tip",
     "max_stable_dt",
+    "peak_voltage",
+    "reaching_time",
     "relative_degrees",
     "settle_time",
     "simulate",

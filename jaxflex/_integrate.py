@@ -14,7 +14,6 @@ tracing, ``simulate`` refuses a step size beyond that limit and says which one t
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import jax
@@ -254,17 +253,3 @@ def simulate(
         switching=switching,
         unroll=int(unroll),
     )
-
-
-def settle_time(t: Any, y: Any, target: Any, tol: float = 0.01) -> float:
-    """Last time [s] at which ``y`` lies outside ``tol * |target|`` of ``target``.
-
-    0 if ``y`` never leaves the band; ``inf`` if it is still outside at the last sample
-    (the response did not settle within the horizon).
-    """
-    t, y = np.asarray(t), np.asarray(y)
-    outside = np.abs(y - float(target)) > tol * abs(float(target))
-    if not outside.any():
-        return 0.0
-    last = int(np.nonzero(outside)[0][-1])
-    return math.inf if last == len(t) - 1 else float(t[last])

@@ -1,0 +1,115 @@
+"""Atomic file output and a dependency-free progress line.
+
+Every file jaxflex writes goes to a temporary file in the same folder first and is then
+renamed over the target, so an interrupted run never leaves a half-written result.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pathlib
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from typing import IO, Any
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
+    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    with atomic_open(path, "w") as fh:
+        fh.write(text)
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if hasattr(obj, "__array__"):
+        arr = np.asarray(obj)
+        return arr.item() if arr.ndim == 0 else arr.tolist()
+    raise TypeError(f"cannot write {type(obj).__name__} as JSON")
+
+
+def atomic_write_json(path: str | os.PathLike, data: Any) -> None:
+    """Write ``data`` as indented JSON (numpy and JAX arrays become lists); inf/nan as null."""
+    text = json.dumps(_finite_or_none(data), indent=2, default=_json_default)
+    atomic_write_text(path, text + "\n")
+
+
+def _finite_or_none(obj: Any) -> Any:
+    import math
+
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    if hasattr(obj, "__array__"):
+        import numpy as np
+
+        arr = np.asarray(obj)
+        return _finite_or_none(arr.item() if arr.ndim == 0 else arr.tolist())
+    return obj
+
+
+def atomic_savefig(fig: Any, path: str | os.PathLike, **kwargs: Any) -> None:
+    """``fig.savefig`` through a temporary file (format taken from the target's suffix)."""
+    path = pathlib.Path(path)
+    kwargs.setdefault("format", path.suffix.lstrip(".") or "png")
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, **kwargs)
+
+
+class Progress:
+    """A one-line progress bar on stderr: ``label [#####.....] 5/10 12.3s  extra``.
+
+    Redrawn in place on a terminal; on a pipe (CI, logs) it prints at most ~20 lines.
+    """
+
+    def __init__(self, total: int, label: str = "", *, stream: IO | None = None, width: int = 24):
+        self.total, self.label, self.width = max(int(total), 1), label, width
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.start = time.perf_counter()
+        self.count = 0
+        self._last_printed = -1
+
+    def update(self, n: int = 1, info: str | Callable[[], str] = "") -> None:
+        self.count = min(self.count + n, self.total)
+        step = max(self.total // 20, 1)
+        if not self.tty and self.count != self.total and self.count - self._last_printed < step:
+            return
+        self._last_printed = self.count
+        text = info() if callable(info) else info
+        filled = int(self.width * self.count / self.total)
+        bar = "#" * filled + "." * (self.width - filled)
+        elapsed = time.perf_counter() - self.start
+        line = f"{self.label} [{bar}] {self.count}/{self.total} {elapsed:6.1f}s {text}".rstrip()
+        end = "" if self.tty and self.count < self.total else "\n"
+        self.stream.write(("\r" if self.tty else "") + line + end)
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty and self.count < self.total:
+            self.stream.write("\n")
+            self.stream.flush()
