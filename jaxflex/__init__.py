@@ -16,6 +16,7 @@ import jax as _jax
 if _os.environ.get("JAXFLEX_ENABLE_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
+from . import io as io
 from ._controller import SWITCHING as SWITCHING
 from ._controller import SMCGains as SMCGains
 from ._controller import control_law as control_law

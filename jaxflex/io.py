@@ -1,4 +1,4 @@
-"""Atomic file output and a dependency-free progress line.
+"""Atomic file output and a dependency-free progress line (public: ``jaxflex.io``).
 
 Every file jaxflex writes goes to a temporary file in the same folder first and is then
 renamed over the target, so an interrupted run never leaves a half-written result.
