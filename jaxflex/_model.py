@@ -130,7 +130,15 @@ def build_model(
     for name in ("L", "rho", "E", "S", "I", "J_m", "B_m", "k_m"):
         check_shape(f"LinkParams.{name}", getattr(params, name), ())
     params.validate()
-    return _build(params, n_elements, n_modes, pzt_cross_stiffness)
+    dtype = jnp.result_type(params.rho)
+    # The assembled stiffness spans ~10 orders of magnitude: in float32 the lowest
+    # eigenvalues drown in its round-off (omega_1 comes out ~20% high). Whenever float64
+    # is available the FEM and the model are computed in it and cast back to ``dtype``.
+    work = jnp.float64 if jax.config.jax_enable_x64 else dtype
+    model = _build(params.astype(work), n_elements, n_modes, pzt_cross_stiffness)
+    if work != dtype:
+        model = jax.tree_util.tree_map(lambda a: a.astype(dtype), model)
+    return model
 
 
 def _build(p: LinkParams, n_elements: int, n_modes: int, pzt_cross_stiffness: bool) -> Model:
