@@ -17,6 +17,7 @@ import numpy as np
 # Modules that register subcommands, in the order they are listed by --help.
 SUBCOMMAND_MODULES = [
     "jaxflex.cli",
+    "jaxflex.reproduce",
 ]
 
 
