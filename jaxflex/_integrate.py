@@ -107,16 +107,24 @@ def closed_loop_jacobian(
 
 
 def max_stable_dt(
-    model: Model, decoupling: Decoupling, gains: SMCGains, switching: str = "tanh", plant: Model | None = None
+    model: Model,
+    decoupling: Decoupling,
+    gains: SMCGains,
+    switching: str = "tanh",
+    plant: Model | None = None,
+    u_limit: Any = None,
 ) -> float:
     """Largest RK4 step [s] that ``simulate`` accepts for these gains (concrete values only).
 
     The bound is RK4_STABILITY_LIMIT / max|mu| over the eigenvalues mu of the linearised
-    closed loop and of the open-loop plant (which takes over while ``u_limit`` saturates).
+    closed loop, the rates lambda_i and k_i/eps_i, and, when a finite ``u_limit`` can
+    saturate the inputs, the eigenvalues of the open-loop plant (which then take over).
     """
     plant = model if plant is None else plant
     jac = np.asarray(closed_loop_jacobian(model, decoupling, gains, switching, plant), dtype=float)
-    rates = [np.max(np.abs(np.linalg.eigvals(jac))), np.max(np.abs(np.linalg.eigvals(np.asarray(plant.A, float))))]
+    rates = [np.max(np.abs(np.linalg.eigvals(jac)))]
+    if u_limit is not None and np.any(np.isfinite(np.asarray(u_limit, dtype=float))):
+        rates.append(np.max(np.abs(np.linalg.eigvals(np.asarray(plant.A, dtype=float)))))
     lam = np.asarray(gains.lam, dtype=float)
     rates.append(lam.max())
     if switching != "sign":
@@ -124,8 +132,8 @@ def max_stable_dt(
     return float(RK4_STABILITY_LIMIT / max(rates))
 
 
-def _check_step_size(model, decoupling, gains, switching, plant, dt):
-    limit = max_stable_dt(model, decoupling, gains, switching, plant)
+def _check_step_size(model, decoupling, gains, switching, plant, dt, u_limit):
+    limit = max_stable_dt(model, decoupling, gains, switching, plant, u_limit)
     if dt <= limit * (1 + 1e-12):
         return
     lam = np.asarray(gains.lam, dtype=float)
@@ -235,7 +243,7 @@ def simulate(
     if is_concrete(model, decoupling, gains, plant):
         if not np.all(np.isfinite(np.asarray(plant.A))) or not np.all(np.isfinite(np.asarray(decoupling.F))):
             raise ValueError("the model or the decoupling holds non-finite values: check the parameters")
-        _check_step_size(model, decoupling, gains, switching, plant, dt)
+        _check_step_size(model, decoupling, gains, switching, plant, dt, u_limit)
 
     gains = jax.tree_util.tree_map(lambda g: jnp.asarray(g, dtype=dtype), gains)
     ctrl = (model.C, model.C @ model.A, decoupling.F, decoupling.G)

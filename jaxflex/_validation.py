@@ -25,7 +25,12 @@ def fmt(value: Any) -> str:
     arr = np.asarray(value)
     if arr.ndim == 0:
         return f"{arr.item():.6g}"
-    return np.array2string(arr, precision=6, separator=", ", threshold=8)
+    flat = arr.ravel()
+    if flat.size <= 8:
+        text = ", ".join(f"{v:.6g}" for v in flat)
+    else:
+        text = ", ".join(f"{v:.6g}" for v in flat[:3]) + ", ..., " + ", ".join(f"{v:.6g}" for v in flat[-3:])
+    return f"[{text}]" if arr.ndim == 1 else f"[{text}] (shape {arr.shape})"
 
 
 def check_finite(name: str, value: Any) -> None:

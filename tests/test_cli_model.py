@@ -1,0 +1,38 @@
+"""`jaxflex model`: the default preset's frequencies, matrices and decoupling gains."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+import jaxflex as jf
+from jaxflex import cli
+
+
+def test_model_json_matches_the_api(capsys):
+    assert cli.main(["model", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    model = jf.build_model(jf.LinkParams.paper())
+    dec = jf.decouple(model)
+    np.testing.assert_allclose(report["omega_rad_s"], np.asarray(model.omega), rtol=1e-12)
+    for key, value in (("M", model.M), ("K", model.K), ("Kp", model.Kp), ("H", model.H), ("f", model.f)):
+        np.testing.assert_allclose(report[key], np.asarray(value), rtol=1e-12)
+    np.testing.assert_allclose(report["F"], np.asarray(dec.F), rtol=1e-12)
+    np.testing.assert_allclose(report["G"], np.asarray(dec.G), rtol=1e-12)
+    assert report["relative_degree"] == [1, 1, 1]
+
+
+def test_model_table_and_options(capsys):
+    assert cli.main(["model", "--n-modes", "3", "--diagonal-pzt-stiffness"]) == 0
+    out = capsys.readouterr().out
+    assert "mode 3: omega =" in out and "relative degrees: [1, 1, 1, 1]" in out
+
+
+def test_console_script_reports_bad_input_with_exit_code_2():
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxflex.cli", "model", "--n-elements", "2"], capture_output=True, text=True
+    )
+    assert proc.returncode == 2
+    assert "n_elements must be an integer >= 4" in proc.stderr
+    assert "Traceback" not in proc.stderr
