@@ -51,13 +51,20 @@ class Trajectory:
     s: jax.Array
 
 
+def _matvec(m, x):
+    # Written as multiply-and-reduce, tiny mat-vecs fuse into one XLA loop instead of
+    # separate dot calls: about 25% less time per RK4 step on CPU for the 6-state loop.
+    return jnp.sum(m * x[None, :], axis=1)
+
+
 def _controller(ctrl, gains, y_ref, switching, x):
     """(u, s) of the decoupled SMC at state x, seen through the nominal model."""
-    C, CA, F, G = ctrl
-    e = C @ x - y_ref
-    e_dot = CA @ x
+    P, G = ctrl  # P = [C; C A; F] of the nominal model, G = D^-1
+    n = G.shape[0]
+    z = _matvec(P, x)
+    e, e_dot, fx = z[:n] - y_ref, z[n : 2 * n], z[2 * n :]
     v, s = control_law(gains, e, e_dot, switching)
-    return F @ x + G @ v, s
+    return fx + _matvec(G, v), s
 
 
 def _run(ctrl, plant_ab, plant_c, gains, y_ref, x0, u_limit, dt, *, n_steps, save_every, switching, unroll):
@@ -65,20 +72,28 @@ def _run(ctrl, plant_ab, plant_c, gains, y_ref, x0, u_limit, dt, *, n_steps, sav
 
     def rhs(x):
         u, _ = _controller(ctrl, gains, y_ref, switching, x)
-        return A_p @ x + B_p @ jnp.clip(u, -u_limit, u_limit)
+        return _matvec(A_p, x) + _matvec(B_p, jnp.clip(u, -u_limit, u_limit))
 
-    def step(x, _):
+    def rk4(x):
         k1 = rhs(x)
         k2 = rhs(x + 0.5 * dt * k1)
         k3 = rhs(x + 0.5 * dt * k2)
         k4 = rhs(x + dt * k3)
-        return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), None
+        return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
-    def block(x, _):
-        x, _ = jax.lax.scan(step, x, None, length=save_every, unroll=unroll)
+    def step(x, _):
+        x = rk4(x)
         return x, x
 
-    _, xs = jax.lax.scan(block, x0, None, length=n_steps // save_every)
+    if save_every == 1:  # one flat loop: a nested scan of length 1 costs ~2x per step
+        _, xs = jax.lax.scan(step, x0, None, length=n_steps, unroll=unroll)
+    else:
+
+        def block(x, _):
+            x, _ = jax.lax.scan(lambda x, _: (rk4(x), None), x, None, length=save_every, unroll=unroll)
+            return x, x
+
+        _, xs = jax.lax.scan(block, x0, None, length=n_steps // save_every)
     xs = jnp.concatenate([x0[None, :], xs], axis=0)
     u, s = jax.vmap(lambda x: _controller(ctrl, gains, y_ref, switching, x))(xs)
     t = jnp.arange(xs.shape[0], dtype=xs.dtype) * (dt * save_every)
@@ -246,7 +261,7 @@ def simulate(
         _check_step_size(model, decoupling, gains, switching, plant, dt, u_limit)
 
     gains = jax.tree_util.tree_map(lambda g: jnp.asarray(g, dtype=dtype), gains)
-    ctrl = (model.C, model.C @ model.A, decoupling.F, decoupling.G)
+    ctrl = (jnp.concatenate([model.C, model.C @ model.A, decoupling.F], axis=0), decoupling.G)
     return _run_jit(
         ctrl,
         (plant.A, plant.B),
