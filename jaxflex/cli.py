@@ -18,6 +18,7 @@ import numpy as np
 SUBCOMMAND_MODULES = [
     "jaxflex.cli",
     "jaxflex.reproduce",
+    "tuning.cli",
 ]
 
 

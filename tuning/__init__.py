@@ -1,0 +1,20 @@
+"""Gain tuning for jaxflex: differentiable costs, a gradient tuner, batched sweeps and baselines.
+
+Built only on jaxflex's public API (``import jaxflex as jf``).
+"""
+
+from .cost import aggregate as aggregate
+from .cost import cost_terms as cost_terms
+from .cost import evaluate as evaluate
+from .cost import evaluate_batch_plants as evaluate_batch_plants
+from .cost import soft_settle_time as soft_settle_time
+from .cost import total_cost as total_cost
+from .cost import voltage_penalty as voltage_penalty
+from .problem import CostWeights as CostWeights
+from .problem import TuningProblem as TuningProblem
+from .problem import default_problem as default_problem
+from .space import GainSpace as GainSpace
+from .space import gain_space as gain_space
+from .tuner import TuneResult as TuneResult
+from .tuner import summarize as summarize
+from .tuner import tune as tune

@@ -1,0 +1,290 @@
+"""``jaxflex tune`` (the main job) and ``jaxflex sweep``.
+
+``jaxflex tune [--config FILE.toml] --out DIR [--resume]`` tunes the SMC gains of every
+channel and writes ``DIR/summary.json``, ``DIR/history.json``, ``DIR/response.png``,
+``DIR/cost_history.png`` and ``DIR/checkpoint.json``.
+
+``jaxflex sweep [--config FILE.toml] --out DIR [--x SPEC] [--y SPEC] [--tuned DIR]
+[--baseline cmaes]`` simulates a grid of two gains and writes heat maps, the raw numbers
+(CSV or NPZ) and ``DIR/comparison.json``: paper gains, grid best and tuned gains, and,
+with ``--baseline``, the closed-loop simulations the gradient tuner and a gradient-free
+search need to reach the grid's best cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io as _io
+import json
+import pathlib
+import time
+
+import numpy as np
+
+import jaxflex as jf
+
+from .baseline import METHODS, search
+from .config import initial_gains, load_config, problem_from_config, tuner_kwargs
+from .report import format_table, plot_history, plot_response, plot_sweep
+from .space import gain_space
+from .sweep import parse_gain_name, sweep
+from .tuner import gains_from_dict, summarize, tune
+
+SUMMARY_KEYS = ("gains", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error", "cost")
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _run_tune(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    cfg = load_config(args.config)
+    kwargs = tuner_kwargs(cfg)
+    if args.iterations is not None:
+        kwargs["iterations"] = args.iterations
+    if args.optimizer is not None:
+        kwargs["optimizer"] = args.optimizer
+    problem = problem_from_config(cfg)
+    init = initial_gains(cfg, problem)
+    out = pathlib.Path(args.out)
+    if args.resume and not (out / "checkpoint.json").exists():
+        raise ValueError(f"--resume: no checkpoint at {out / 'checkpoint.json'}")
+    print(
+        f"jaxflex tune: slew {cfg['problem']['slew_deg']:g} deg, horizon {problem.t_final:g} s, dt {problem.dt:g} s, "
+        f"{problem.switching} switching, limits {problem.limits.tolist()} V, {kwargs['optimizer']}, "
+        f"{kwargs['iterations']} iterations"
+    )
+    t_setup = time.perf_counter() - t0
+    result = tune(problem, init, checkpoint_path=out / "checkpoint.json", resume=args.resume,
+                  progress=not args.quiet, **kwargs)  # fmt: skip
+    t_after = time.perf_counter()
+    s = result.summary
+    print(format_table({"paper gains": s["initial"], "tuned": s["tuned"]}, problem.limits))
+    print(
+        f"closed-loop simulations: {result.n_simulations} (each with its reverse pass), "
+        f"rejected steps: {result.n_rejected}, compilations of the step: {result.compilations}"
+    )
+    if not s["tuned"]["feasible"]:
+        print("warning: the tuned gains do NOT keep every commanded voltage within its limit")
+    if s["tuned"]["settle_time_s"] is None:
+        print("warning: the tuned slew does not settle within the horizon")
+    plot_response(problem, {"paper gains": result.initial_gains, "tuned": result.gains}, out / "response.png")
+    plot_history(result.history, out / "cost_history.png", problem.limits)
+    tuned = gains_from_dict(s["tuned"]["gains"])
+    rates = np.maximum(np.asarray(tuned.lam), np.asarray(tuned.k) / np.asarray(tuned.eps))
+    jf.io.atomic_write_json(
+        out / "history.json",
+        {
+            "parameters": result.space.names(),
+            "lower_bounds": result.space.lo.tolist(),
+            "upper_bounds": result.space.hi.tolist(),
+            "n_simulations": result.n_simulations,
+            "n_rejected": result.n_rejected,
+            "compilations": result.compilations,
+            "stopped": result.stopped,
+            "tuned_feasible": s["tuned"]["feasible"],
+            "tuned_max_rate_times_dt": float(np.max(rates) * problem.dt),
+            "tuned_max_stable_dt_s": jf.max_stable_dt(problem.model, problem.decoupling, tuned, problem.switching),
+            "history": result.history,
+        },
+    )
+    summary = {
+        "initial": {k: s["initial"][k] for k in SUMMARY_KEYS},
+        "tuned": {k: s["tuned"][k] for k in SUMMARY_KEYS},
+        "dt": problem.dt,
+        "t_final": problem.t_final,
+        "switching": problem.switching,
+        "u_limit_V": problem.limits.tolist(),
+        "iterations": s["iterations"],
+        # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
+        "wall_time_s": t_setup + s["wall_time_s"] + (time.perf_counter() - t_after),
+    }
+    jf.io.atomic_write_json(out / "summary.json", summary)
+    print(f"wrote {out}/summary.json, history.json, response.png, cost_history.png ({summary['wall_time_s']:.1f} s)")
+    return 0
+
+
+def _axis(spec: str, n_channels: int) -> tuple[str, np.ndarray]:
+    parts = spec.split(":")
+    if len(parts) not in (4, 5):
+        raise ValueError(f"sweep axis must be NAME:LOW:HIGH:N[:lin], got {spec!r}")
+    name = parts[0]
+    parse_gain_name(name, n_channels)
+    try:
+        lo, hi, n = float(parts[1]), float(parts[2]), int(parts[3])
+    except ValueError:
+        raise ValueError(f"sweep axis {spec!r}: LOW and HIGH must be numbers and N an integer") from None
+    if not (0 < lo < hi) or not (2 <= n <= 1000):
+        raise ValueError(f"sweep axis {spec!r}: need 0 < LOW < HIGH and 2 <= N <= 1000")
+    if len(parts) == 5 and parts[4] != "lin":
+        raise ValueError(f"sweep axis {spec!r}: the fifth field may only be 'lin'")
+    values = np.linspace(lo, hi, n) if len(parts) == 5 else np.geomspace(lo, hi, n)
+    return name, values
+
+
+def _first_reaching(history: list[dict], target: float) -> int | None:
+    for h in history:
+        if h["cost"] <= target:
+            return int(h["simulations"])
+    return None
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    cfg = load_config(args.config)
+    if args.baseline != "none" and args.baseline_budget < 1:
+        raise ValueError(f"--baseline-budget must be >= 1, got {args.baseline_budget}")
+    problem = problem_from_config(cfg)
+    x = _axis(args.x, problem.n_channels)
+    y = _axis(args.y, problem.n_channels)
+    tuned_dir = pathlib.Path(args.tuned) if args.tuned else None
+    tuned_summary = history = None
+    if tuned_dir is not None:
+        try:
+            tuned_summary = json.loads((tuned_dir / "summary.json").read_text())
+            history = json.loads((tuned_dir / "history.json").read_text())["history"]
+        except (OSError, json.JSONDecodeError, KeyError) as exc:
+            raise ValueError(f"--tuned {tuned_dir}: cannot read summary.json and history.json ({exc})") from None
+    base = initial_gains(cfg, problem)
+    out = pathlib.Path(args.out)
+    n_pts = x[1].size * y[1].size
+    print(f"jaxflex sweep: {x[0]} x {y[0]}, {n_pts} closed-loop simulations at dt {problem.dt:g} s")
+    res = sweep(problem, base, x, y, chunk=args.chunk)
+    t_sweep = time.perf_counter() - t0
+
+    _write_raw(res, out, args.format)
+    i_settle = res.best("settle")
+    i_cost = res.best("cost", feasible_only=False)
+    marks = {}
+    if i_settle is not None:
+        marks["grid best (feasible, settle)"] = _coords(res, i_settle)
+    columns = {"paper gains": summarize(problem, base)}
+    if i_settle is not None:
+        columns["grid best"] = summarize(problem, _gains_at(res, i_settle))
+    if tuned_summary is not None:
+        tuned = gains_from_dict(tuned_summary["tuned"]["gains"])
+        columns["tuned"] = summarize(problem, tuned)
+        xk, xi = parse_gain_name(x[0], problem.n_channels)
+        yk, yi = parse_gain_name(y[0], problem.n_channels)
+        marks["tuned"] = (float(np.asarray(getattr(tuned, xk))[xi]), float(np.asarray(getattr(tuned, yk))[yi]))
+    plot_sweep(res, out / "sweep.png", marks=marks)
+    print(format_table(columns, problem.limits))
+
+    comparison: dict = {
+        "x": x[0],
+        "y": y[0],
+        "grid_points": n_pts,
+        "sweep_wall_time_s": t_sweep,
+        "feasible_points": int(np.sum(res.feasible)),
+        "columns": columns,
+        "grid_best_cost": None if i_cost is None else res.point(i_cost),
+    }
+    if i_settle is not None and tuned_summary is not None and columns["tuned"]["settle_time_s"] is not None:
+        ratio = columns["tuned"]["settle_time_s"] / columns["grid best"]["settle_time_s"]
+        comparison["tuned_over_grid_best_settle"] = ratio
+        print(f"tuned settle time / grid-best feasible settle time = {ratio:.4f}")
+    if i_cost is not None:
+        target = float(res.cost.ravel()[i_cost])
+        comparison["target_cost"] = target
+        if history is not None:
+            comparison["gradient_simulations_to_target"] = _first_reaching(history, target)
+            print(f"grid-best cost {target:.6g}: gradient tuner reaches it after "
+                  f"{comparison['gradient_simulations_to_target']} closed-loop simulations")  # fmt: skip
+        if args.baseline != "none":
+            space = gain_space(problem, base, **_space_kwargs(cfg))
+            runs = []
+            for seed in range(args.seeds):
+                b = search(problem, space, method=args.baseline, budget=args.baseline_budget, seed=seed,
+                           target=target, progress=not args.quiet)  # fmt: skip
+                runs.append({"seed": seed, "simulations_to_target": b.simulations_to_target,
+                             "n_simulations": b.n_simulations, "best_cost": b.cost})  # fmt: skip
+                reached = "not reached" if b.simulations_to_target is None else b.simulations_to_target
+                print(f"{args.baseline} seed {seed}: {reached} (best cost {b.cost:.6g} in {b.n_simulations})")
+            comparison["baseline"] = {"method": args.baseline, "budget": args.baseline_budget, "runs": runs}
+    comparison["wall_time_s"] = time.perf_counter() - t0
+    jf.io.atomic_write_json(out / "comparison.json", comparison)
+    print(f"wrote {out}/sweep.{args.format}, sweep.png, comparison.json ({comparison['wall_time_s']:.1f} s)")
+    return 0
+
+
+def _space_kwargs(cfg: dict) -> dict:
+    t = cfg["tuner"]
+    return {
+        "free_lam": t["free_lam"],
+        "free_k": t["free_k"],
+        "tune_eps": t["tune_eps"],
+        "lam_bounds": (t["lam_min"], t["lam_max"]),
+        "k_span": t["k_span"],
+    }
+
+
+def _gains_at(res, index: int) -> jf.SMCGains:
+    return jf.SMCGains.create(*(np.asarray(getattr(res.gains, n))[index] for n in ("lam", "k", "eps")))
+
+
+def _coords(res, index: int) -> tuple[float, float]:
+    iy, ix = np.unravel_index(index, res.cost.shape)
+    return float(res.x_values[ix]), float(res.y_values[iy])
+
+
+def _write_raw(res, out: pathlib.Path, fmt: str) -> None:
+    Y, X = np.meshgrid(res.y_values, res.x_values, indexing="ij")
+    cols = {
+        res.x_name: X.ravel(),
+        res.y_name: Y.ravel(),
+        "cost": res.cost.ravel(),
+        "settle_time_s": res.settle_time_s.ravel(),
+        "feasible": res.feasible.ravel().astype(int),
+    }
+    pv = res.peak_voltage_V.reshape(-1, res.peak_voltage_V.shape[-1])
+    for i in range(pv.shape[1]):
+        cols["peak_motor_V" if i == 0 else f"peak_pzt{i}_V"] = pv[:, i]
+    mt = res.max_modal_tip_m.reshape(-1, res.max_modal_tip_m.shape[-1])
+    for i in range(mt.shape[1]):
+        cols[f"max_mode{i + 1}_tip_m"] = mt[:, i]
+    if fmt == "npz":
+        with jf.io.atomic_open(out / "sweep.npz", "wb") as fh:
+            np.savez(fh, x_values=res.x_values, y_values=res.y_values, **cols)
+        return
+    buf = _io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(list(cols))
+    for row in zip(*cols.values()):
+        writer.writerow([f"{v:.10g}" if isinstance(v, float | np.floating) else v for v in row])
+    jf.io.atomic_write_text(out / "sweep.csv", buf.getvalue())
+
+
+def register(subparsers) -> None:
+    """Add the ``tune`` and ``sweep`` subcommands."""
+    p = subparsers.add_parser(
+        "tune", help="tune the SMC gains of every channel within the voltage limits (the main job)"
+    )
+    p.add_argument("--config", help="TOML file (see tuning/config.py); default: the 45 deg slew job")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument("--iterations", type=_non_negative_int, help="override tuner.iterations")
+    p.add_argument("--optimizer", choices=("adam", "lbfgs"), help="override tuner.optimizer")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_tune)
+
+    s = subparsers.add_parser("sweep", help="simulate a grid of two gains; heat maps, feasible region, baseline")
+    s.add_argument("--config", help="TOML file (the same as for tune)")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--x", default="lam_theta:0.05:3:40", help="NAME:LOW:HIGH:N[:lin] (default lam_theta:0.05:3:40)")
+    s.add_argument("--y", default="k_theta:0.002:0.05:40", help="NAME:LOW:HIGH:N[:lin] (default k_theta:0.002:0.05:40)")
+    s.add_argument("--tuned", help="folder of a tune run: mark its point, add it to the table")
+    s.add_argument("--format", choices=("csv", "npz"), default="csv", help="raw numbers (default csv)")
+    s.add_argument("--baseline", choices=("none", *METHODS), default="none", help="gradient-free search to compare")
+    s.add_argument("--baseline-budget", type=int, default=3000, help="simulations per baseline run (default 3000)")
+    s.add_argument("--seeds", type=_non_negative_int, default=3, help="baseline runs with seeds 0..N-1 (default 3)")
+    s.add_argument("--chunk", type=int, default=32, help="points per vmapped batch (default 32)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_run_sweep)

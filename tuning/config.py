@@ -1,0 +1,246 @@
+"""TOML configuration of ``jaxflex tune`` / ``jaxflex sweep``, validated before any computation.
+
+Every key has a type and a range; an unknown key, a wrong type or a value out of range
+raises ``ValueError`` naming the key (``jaxflex`` turns it into exit code 2). All keys are
+optional; the defaults are the main job (45° slew, zero modal set-points, motor ±10 V,
+PZTs ±200 V, paper gains as the start). Example::
+
+    [problem]
+    slew_deg = 45.0
+    t_final = 40.0        # s
+    dt = 1e-3             # s
+
+    [limits]
+    motor_V = 10.0
+    pzt_V = [200.0, 200.0]
+
+    [cost]
+    w_settle = 1.0
+    w_voltage = 100.0
+
+    [tuner]
+    iterations = 150
+    optimizer = "adam"
+    free_lam = [true, true, true]
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import tomllib
+from collections.abc import Callable
+from typing import Any
+
+import jax.numpy as jnp
+
+import jaxflex as jf
+
+from .problem import EPS_RULES, CostWeights, TuningProblem, default_problem
+
+N_MODES = 2
+
+
+def _num(lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False, integer: bool = False):
+    def check(name: str, v: Any) -> Any:
+        ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
+        if isinstance(v, bool) or not ok_type:
+            raise ValueError(f"config key {name} must be {'an integer' if integer else 'a number'}, got {v!r}")
+        bad = not math.isfinite(v) or (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi)
+        if bad:
+            left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+            raise ValueError(f"config key {name} = {v!r} is out of range {left}{lo:g}, {hi:g}{right}")
+        return int(v) if integer else float(v)
+
+    return check
+
+
+def _choice(options: tuple[str, ...]):
+    def check(name: str, v: Any) -> str:
+        if not isinstance(v, str) or v not in options:
+            raise ValueError(f"config key {name} must be one of {list(options)}, got {v!r}")
+        return v
+
+    return check
+
+
+def _boolean(name: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"config key {name} must be true or false, got {v!r}")
+    return v
+
+
+def _list(item: Callable[[str, Any], Any], n: int, *, scalar_ok: bool = False):
+    def check(name: str, v: Any) -> list:
+        if scalar_ok and not isinstance(v, list):
+            return [item(name, v)] * n
+        if not isinstance(v, list) or len(v) != n:
+            raise ValueError(f"config key {name} must be a list of {n} values, got {v!r}")
+        return [item(f"{name}[{i}]", x) for i, x in enumerate(v)]
+
+    return check
+
+
+_N_CH = 1 + N_MODES
+_POS = _num(0.0, 1e6, lo_open=True)
+
+SCHEMA: dict[str, dict[str, tuple[Callable[[str, Any], Any], Any]]] = {
+    "problem": {
+        "slew_deg": (_num(0.0, 180.0, lo_open=True), 45.0),
+        "modal_setpoints_mm": (_list(_num(-100.0, 100.0), N_MODES), [0.0] * N_MODES),
+        "t_final": (_num(0.0, 1e4, lo_open=True), 40.0),
+        "dt": (_num(0.0, 0.01, lo_open=True), 1e-3),
+        "switching": (_choice(jf.SWITCHING), "tanh"),
+        "saturate": (_boolean, False),
+        "eps_rule": (_choice(EPS_RULES), "rate"),
+        "eps_rate": (_num(0.0, 1e6, lo_open=True), 1000.0),
+        "eps_courant": (_num(0.0, 1.39, lo_open=True), 1.0),
+        "n_elements": (_num(4, 400, integer=True), 40),
+    },
+    "limits": {
+        "motor_V": (_num(0.0, 1e6, lo_open=True), 10.0),
+        "pzt_V": (_list(_num(0.0, 1e6, lo_open=True), N_MODES, scalar_ok=True), [200.0] * N_MODES),
+    },
+    "cost": {
+        "w_settle": (_num(0.0, 1e9), 1.0),
+        "w_track": (_num(0.0, 1e9), 0.01),
+        "w_vibration": (_num(0.0, 1e9), 1.0),
+        "w_voltage": (_num(0.0, 1e9), 100.0),
+        "w_effort": (_num(0.0, 1e9), 0.0),
+        "w_chatter": (_num(0.0, 1e9), 0.0),
+        "settle_tol": (_num(0.0, 0.5, lo_open=True), 0.01),
+        "settle_width": (_num(0.0, 100.0, lo_open=True), 1.0),
+        "vib_scale_mm": (_num(0.0, 1e4, lo_open=True), 1.0),
+        "voltage_margin": (_num(0.0, 0.5, hi_open=True), 0.01),
+    },
+    "tuner": {
+        "optimizer": (_choice(("adam", "lbfgs")), "adam"),
+        "iterations": (_num(0, 100000, integer=True), 150),
+        "learning_rate": (_num(0.0, 10.0, lo_open=True), 0.2),
+        "lr_decay": (_num(0.0, 1.0, lo_open=True), 0.98),
+        "free_lam": (_list(_boolean, _N_CH, scalar_ok=True), [True] * _N_CH),
+        "free_k": (_list(_boolean, _N_CH, scalar_ok=True), [True] * _N_CH),
+        "tune_eps": (_boolean, False),
+        "lam_min": (_num(0.0, 1e6, lo_open=True), 1e-3),
+        "lam_max": (_num(0.0, 1e9, lo_open=True), 1e9),
+        "k_span": (_num(1.0, 1e12, lo_open=True), 1e6),
+        "checkpoint_every": (_num(1, 100000, integer=True), 10),
+        "max_retries": (_num(0, 100, integer=True), 8),
+    },
+    "initial": {
+        "lam": (_list(_POS, _N_CH), [10.0] * _N_CH),
+        "k": (_list(_POS, _N_CH), [10.0, 0.1, 0.01]),
+        "eps": (_list(_POS, _N_CH), None),
+    },
+}
+
+
+def validate_config(raw: dict) -> dict:
+    """Check a parsed TOML document against ``SCHEMA``; return it with every default filled in."""
+    if not isinstance(raw, dict):
+        raise ValueError("config must be a TOML table")
+    out: dict[str, dict[str, Any]] = {}
+    for section in raw:
+        if section not in SCHEMA:
+            raise ValueError(f"config: unknown section [{section}] (known: {', '.join(SCHEMA)})")
+        if not isinstance(raw[section], dict):
+            raise ValueError(f"config: [{section}] must be a table, got {raw[section]!r}")
+    for section, keys in SCHEMA.items():
+        given = raw.get(section, {})
+        for key in given:
+            if key not in keys:
+                raise ValueError(f"config: unknown key {section}.{key} (known in [{section}]: {', '.join(keys)})")
+        out[section] = {}
+        for key, (check, default) in keys.items():
+            out[section][key] = check(f"{section}.{key}", given[key]) if key in given else default
+    t = out["tuner"]
+    if t["lam_min"] >= t["lam_max"]:
+        raise ValueError(f"config: tuner.lam_min = {t['lam_min']:g} must be below tuner.lam_max = {t['lam_max']:g}")
+    p = out["problem"]
+    ratio = p["t_final"] / p["dt"]
+    if abs(ratio - round(ratio)) > 1e-6 * ratio:
+        raise ValueError(
+            f"config: problem.t_final = {p['t_final']:g} s must be a multiple of problem.dt = {p['dt']:g} s"
+        )
+    rate_max = 0.5 * jf.RK4_STABILITY_LIMIT / p["dt"]
+    if p["eps_rule"] == "rate" and p["eps_rate"] > rate_max:
+        raise ValueError(
+            f"config: problem.eps_rate = {p['eps_rate']:g} 1/s is too fast for dt = {p['dt']:g} s "
+            f"(RK4 needs eps_rate <= {rate_max:.4g} 1/s)"
+        )
+    if p["eps_rule"] == "fixed" and out["initial"]["eps"] is None:
+        raise ValueError("config: problem.eps_rule = 'fixed' needs initial.eps")
+    return out
+
+
+def load_config(path: str | pathlib.Path | None) -> dict:
+    """Read and validate a TOML file (``None``: the defaults)."""
+    if path is None:
+        return validate_config({})
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ValueError(f"cannot read config {path}: {exc.strerror}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"config {path} is not valid TOML: {exc}") from None
+    return validate_config(raw)
+
+
+def problem_from_config(cfg: dict) -> TuningProblem:
+    """The ``TuningProblem`` of a validated config."""
+    p, c, lim = cfg["problem"], cfg["cost"], cfg["limits"]
+    weights = CostWeights(
+        settle=c["w_settle"],
+        track=c["w_track"],
+        vibration=c["w_vibration"],
+        voltage=c["w_voltage"],
+        effort=c["w_effort"],
+        chatter=c["w_chatter"],
+        settle_tol=c["settle_tol"],
+        settle_width=c["settle_width"],
+        vib_scale_m=c["vib_scale_mm"] * 1e-3,
+        voltage_margin=c["voltage_margin"],
+    )
+    return default_problem(
+        slew_deg=p["slew_deg"],
+        modal_setpoints_m=[x * 1e-3 for x in p["modal_setpoints_mm"]],
+        n_elements=p["n_elements"],
+        t_final=p["t_final"],
+        dt=p["dt"],
+        switching=p["switching"],
+        u_limit=tuple([lim["motor_V"], *lim["pzt_V"]]),
+        weights=weights,
+        eps_rule=p["eps_rule"],
+        eps_rate=p["eps_rate"],
+        eps_courant=p["eps_courant"],
+        saturate=p["saturate"],
+    )
+
+
+def initial_gains(cfg: dict, problem: TuningProblem) -> jf.SMCGains:
+    """Starting gains of a validated config; ε from ``initial.eps`` or the problem's rule."""
+    ini = cfg["initial"]
+    k = jnp.asarray(ini["k"], dtype=float)
+    eps = problem.eps_for(k) if ini["eps"] is None or problem.eps_rule != "fixed" else jnp.asarray(ini["eps"])
+    return jf.SMCGains.create(ini["lam"], k, eps)
+
+
+def tuner_kwargs(cfg: dict) -> dict:
+    """Keyword arguments of ``tuning.tune`` from a validated config."""
+    t = cfg["tuner"]
+    return {
+        "iterations": t["iterations"],
+        "optimizer": t["optimizer"],
+        "learning_rate": t["learning_rate"],
+        "lr_decay": t["lr_decay"],
+        "free_lam": t["free_lam"],
+        "free_k": t["free_k"],
+        "tune_eps": t["tune_eps"],
+        "lam_bounds": (t["lam_min"], t["lam_max"]),
+        "k_span": t["k_span"],
+        "checkpoint_every": t["checkpoint_every"],
+        "max_retries": t["max_retries"],
+    }

@@ -1,0 +1,155 @@
+"""Tables and figures of a tuning run and of a sweep (matplotlib, written atomically)."""
+
+from __future__ import annotations
+
+import math
+import pathlib
+from typing import Any
+
+import numpy as np
+
+import jaxflex as jf
+
+from .cost import simulate_gains
+from .problem import TuningProblem
+from .sweep import SweepResult, parse_gain_name
+
+
+def _fmt_settle(s: float | None) -> str:
+    return "not settled" if s is None else f"{s:.3f}"
+
+
+def format_table(columns: dict[str, dict], limits: Any) -> str:
+    """Side-by-side table of summaries (``tuning.summarize`` dicts), one column per entry."""
+    names = list(columns)
+    limits = np.asarray(limits, dtype=float)
+    rows = [("", names)]
+    n_in = limits.shape[0]
+    for i in range(n_in):
+        label = "motor" if i == 0 else f"PZT {i}"
+        rows.append(
+            (f"peak {label} [V] (limit {limits[i]:g})", [f"{c['peak_voltage_V'][i]:.4g}" for c in columns.values()])
+        )
+    rows.append(("settle time [s]", [_fmt_settle(c["settle_time_s"]) for c in columns.values()]))
+    n_modes = len(next(iter(columns.values()))["max_modal_tip_m"])
+    for i in range(n_modes):
+        rows.append((f"peak mode {i + 1} tip [m]", [f"{c['max_modal_tip_m'][i]:.3g}" for c in columns.values()]))
+    rows.append(("cost", [f"{c['cost']:.5g}" for c in columns.values()]))
+    rows.append(("within limits", ["yes" if c["feasible"] else "NO" for c in columns.values()]))
+    rows.append(("lambda [1/s]", [" ".join(f"{x:.4g}" for x in c["gains"]["lam"]) for c in columns.values()]))
+    rows.append(("k [m/s^2]", [" ".join(f"{x:.4g}" for x in c["gains"]["k"]) for c in columns.values()]))
+    w0 = max(len(r[0]) for r in rows)
+    widths = [max(len(r[1][j]) for r in rows) for j in range(len(names))]
+    lines = []
+    for label, cells in rows:
+        lines.append(f"{label:<{w0}}  " + "  ".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
+    return "\n".join(lines)
+
+
+def plot_response(
+    problem: TuningProblem, responses: dict[str, jf.SMCGains], path: str | pathlib.Path, *, every: int | None = None
+) -> None:
+    """Angle, modal tip contributions and the commanded voltages (limits dashed) per gain set."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    every = every or max(1, problem.n_steps // 4000)
+    limits = problem.limits
+    n_in = limits.shape[0]
+    fig, axes = plt.subplots(2 + n_in, len(responses), figsize=(5.5 * len(responses), 2.0 * (2 + n_in)), squeeze=False)
+    for col, (title, gains) in enumerate(responses.items()):
+        traj = simulate_gains(problem, gains)
+        t = np.asarray(traj.t)[::every]
+        y = np.asarray(traj.y)[::every]
+        u = np.asarray(traj.u)[::every]
+        theta = np.degrees(y[:, 0] / float(np.asarray(problem.model.length)))
+        target = math.degrees(problem.slew / float(np.asarray(problem.model.length)))
+        ax = axes[0, col]
+        ax.plot(t, theta)
+        ax.axhline(target, color="k", lw=0.6, ls=":")
+        ax.set_ylabel("joint angle [deg]")
+        ax.set_title(title)
+        ax = axes[1, col]
+        for i in range(1, y.shape[1]):
+            ax.plot(t, y[:, i] * 1e3, label=f"mode {i}")
+        ax.set_ylabel("modal tip [mm]")
+        ax.legend(fontsize=7)
+        for i in range(n_in):
+            ax = axes[2 + i, col]
+            ax.plot(t, u[:, i])
+            for sgn in (1, -1):
+                ax.axhline(sgn * limits[i], color="r", lw=0.8, ls="--")
+            ax.set_ylabel(("motor" if i == 0 else f"PZT {i}") + " [V]")
+        axes[-1, col].set_xlabel("t [s]")
+    fig.tight_layout()
+    jf.io.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def plot_history(history: list[dict], path: str | pathlib.Path, limits: Any) -> None:
+    """Cost and peak voltage / limit per iteration."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    it = [h["iteration"] for h in history]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
+    a1.semilogy(it, [h["cost"] for h in history])
+    a1.set_xlabel("iteration")
+    a1.set_ylabel("cost")
+    a1.set_title("cost")
+    ratio = np.asarray([h["peak_voltage_V"] for h in history]) / np.asarray(limits, dtype=float)
+    for i in range(ratio.shape[1]):
+        a2.semilogy(it, ratio[:, i], label="motor" if i == 0 else f"PZT {i}")
+    a2.axhline(1.0, color="r", ls="--", lw=0.8)
+    a2.set_xlabel("iteration")
+    a2.set_ylabel("peak |u| / limit")
+    a2.legend(fontsize=7)
+    fig.tight_layout()
+    jf.io.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def plot_sweep(
+    res: SweepResult, path: str | pathlib.Path, *, marks: dict[str, tuple[float, float]] | None = None
+) -> None:
+    """Heat maps of cost and settle time over the grid; feasible region outlined; points marked."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    X, Y = np.meshgrid(res.x_values, res.y_values)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    panels = (
+        ("log10 cost", np.log10(np.maximum(res.cost, 1e-300))),
+        ("settle time [s]", np.where(np.isfinite(res.settle_time_s), res.settle_time_s, np.nan)),
+    )
+    for ax, (title, z) in zip(axes, panels):
+        mesh = ax.pcolormesh(X, Y, z, shading="nearest", cmap="viridis")
+        fig.colorbar(mesh, ax=ax, label=title)
+        if np.any(res.feasible) and not np.all(res.feasible):
+            ax.contour(X, Y, res.feasible.astype(float), levels=[0.5], colors="w", linewidths=1.5)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(_axis_label(res.x_name))
+        ax.set_ylabel(_axis_label(res.y_name))
+        ax.set_title(title + " (white: voltage limits boundary)")
+        for (label, (mx, my)), style in zip((marks or {}).items(), ("r*", "wo", "m^", "cs")):
+            ax.plot([mx], [my], style, ms=10, mec="k", label=label)
+        if marks:
+            ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    jf.io.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def _axis_label(name: str | None) -> str:
+    if name is None:
+        return ""
+    kind, _ = parse_gain_name(name, 5)
+    unit = {"lam": "1/s", "k": "m/s^2", "eps": "m/s"}[kind]
+    return f"{name} [{unit}]"
