@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES = [
     "jaxflex.cli",
     "jaxflex.reproduce",
     "tuning.cli",
+    "tuning.bench",
 ]
 
 
