@@ -161,7 +161,10 @@ def _run_sweep(args: argparse.Namespace) -> int:
     t_sweep = time.perf_counter() - t0
 
     _write_raw(res, out, args.format)
+    # Grid best: the feasible point that settles first (or, if none settles, the cheapest feasible one).
     i_settle = res.best("settle")
+    if i_settle is None:
+        i_settle = res.best("cost")
     i_cost = res.best("cost", feasible_only=False)
     marks = {}
     if i_settle is not None:
@@ -187,7 +190,8 @@ def _run_sweep(args: argparse.Namespace) -> int:
         "columns": columns,
         "grid_best_cost": None if i_cost is None else res.point(i_cost),
     }
-    if i_settle is not None and tuned_summary is not None and columns["tuned"]["settle_time_s"] is not None:
+    settled = i_settle is not None and columns["grid best"]["settle_time_s"] is not None
+    if settled and tuned_summary is not None and columns["tuned"]["settle_time_s"] is not None:
         ratio = columns["tuned"]["settle_time_s"] / columns["grid best"]["settle_time_s"]
         comparison["tuned_over_grid_best_settle"] = ratio
         print(f"tuned settle time / grid-best feasible settle time = {ratio:.4f}")

@@ -72,9 +72,9 @@ def cost_terms(problem: TuningProblem, traj: jf.Trajectory) -> dict[str, jax.Arr
     y_ref = jnp.asarray(problem.y_ref, dtype=traj.y.dtype)
     limits = jnp.asarray(problem.limits, dtype=traj.u.dtype)
     e_rel = (traj.y[:, 0] - y_ref[0]) / problem.slew
-    modal = (traj.y[:, 1:] - y_ref[1:]) / w.vib_scale_m
-    u_rel = traj.u / limits
-    du = jnp.diff(traj.u, axis=0) / limits
+    modal = (traj.y[:, 1:] - y_ref[None, 1:]) / w.vib_scale_m
+    u_rel = traj.u / limits[None, :]
+    du = jnp.diff(traj.u, axis=0) / limits[None, :]
     return {
         "settle": soft_settle_time(traj.t, e_rel, w.settle_tol, w.settle_width) / problem.t_final,
         "track": _time_mean(e_rel**2),

@@ -172,6 +172,11 @@ def _decode_tree(template: Any, leaves: list[dict]) -> Any:
     return jax.tree_util.tree_unflatten(treedef, restored)
 
 
+def _strong(tree: Any) -> Any:
+    """Leaves as arrays of explicit dtype (no weakly typed Python scalars)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
+
+
 def _record(aux: dict, iteration: int, scale: float, n_sims: int) -> dict:
     aux = jax.device_get(aux)
     settle = float(aux["settle_time_s"])
@@ -321,13 +326,14 @@ def tune(
             trials = jnp.zeros((), jnp.int32)
         new_theta = space.clip(theta + scale * updates)
         new_theta = jnp.where(ok, new_theta, theta)
-        new_state = jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o), new_state, opt_state)
+        # Same dtypes in as out (no weak types), so that the step never recompiles.
+        new_state = jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o).astype(o.dtype), new_state, opt_state)
         return new_theta, new_state, ok, aux, grad, trials
 
     step_jit = jax.jit(step)
 
     theta = space.initial()
-    opt_state = opt.init(theta)
+    opt_state = _strong(opt.init(theta))
     prev: tuple[Any, Any] | None = None
     history: list[dict] = []
     best: dict | None = None
@@ -409,20 +415,23 @@ def tune(
                 continue
             rec = _record(aux, done, scale, n_sims)
             if redo:
-                # Same point as the last record, now stepped with a smaller scale.
+                # Same point as the last record, now stepped with a smaller scale; the
+                # rejection count and the reduced scale stand until a new point passes.
                 rec["iteration"] = history[-1]["iteration"]
                 rec["retried"] = True
                 history[-1] = rec
                 done -= 1
             else:
                 history.append(rec)
+                retries = 0
+                if len(history) > 1:
+                    scale = min(1.0, 2.0 * scale)
+                    rec["step_scale"] = scale
             redo = False
-            retries = 0
             if _better(rec, best):
                 best = rec
             prev = (theta, opt_state)
             theta, opt_state = new_theta, new_state
-            scale = min(1.0, 2.0 * scale)
             done += 1
             if callback is not None:
                 callback(rec)

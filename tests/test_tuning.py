@@ -1,0 +1,230 @@
+"""The tuning cost, the gradient tuner, its checkpoints and the ``jaxflex tune`` command."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflex as jf
+import tuning
+from jaxflex.cli import main
+from tuning.cost import aggregate, voltage_penalty
+
+# Short horizons keep each compiled simulation small (500 RK4 steps).
+T_SHORT = 0.5
+
+
+@pytest.fixture(scope="module")
+def problem():
+    weights = tuning.CostWeights(effort=0.1, chatter=0.01, track=0.1)
+    return tuning.default_problem(t_final=T_SHORT, dt=1e-3, weights=weights)
+
+
+def test_penalty_zero_inside_limits_and_growing_outside():
+    limits = jnp.array([10.0, 200.0, 200.0])
+    t = jnp.linspace(0.0, 1.0, 101)[:, None]
+    shape = jnp.sin(2 * jnp.pi * t)
+    inside = shape * (limits * jnp.array([0.999, 0.5, 1.0]))[None, :]
+    assert float(voltage_penalty(inside, limits)) == 0.0
+    # The margin reserves 1% of each limit: 99.9% of the motor limit is then outside.
+    assert float(voltage_penalty(inside, limits, margin=0.01)) > 0.0
+    values = [float(voltage_penalty(shape * limits[None, :] * f, limits)) for f in (1.01, 1.1, 2.0, 10.0, 1e3)]
+    assert values[0] > 0.0
+    assert all(b > a for a, b in itertools.pairwise(values))
+    # Quadratic in the log of the peak excess, summed over inputs.
+    np.testing.assert_allclose(values[2], 3 * math.log(2.0) ** 2, rtol=1e-3)
+    # C1 at the limit: the gradient vanishes as the peak approaches it from outside.
+    g = jax.grad(lambda f: voltage_penalty(shape * limits[None, :] * f, limits))(1.0 + 1e-6)
+    assert 0.0 < float(g) < 1e-4
+
+
+def test_soft_settle_time_matches_settle_time_for_exponential_decay():
+    t = jnp.linspace(0.0, 20.0, 20001)
+    e = -jnp.exp(-0.5 * t)
+    hard = float(jf.settle_time(t, 1.0 + e, jnp.asarray(1.0), 0.01))
+    soft = float(tuning.soft_settle_time(t, e, tol=0.01, width=1.0))
+    assert hard == pytest.approx(math.log(100) / 0.5, abs=2e-3)
+    assert soft == pytest.approx(hard, rel=2e-3)
+
+
+def test_cvar_is_mean_of_worst_tail():
+    c = jnp.array([1.0, 5.0, 2.0, 4.0, 3.0])
+    assert float(aggregate(c, "mean")) == pytest.approx(3.0)
+    assert float(aggregate(c, "cvar", 0.6)) == pytest.approx(4.5)
+    assert float(aggregate(c, "cvar", 0.0)) == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="risk"):
+        aggregate(c, "worst")
+
+
+def test_cost_gradient_matches_central_differences(problem):
+    space = tuning.gain_space(problem, jf.SMCGains(*_paper_for(problem)), tune_eps=True)
+
+    @jax.jit
+    def cost(theta):
+        return tuning.evaluate(problem, space.gains(theta))["cost"]
+
+    # A point where the penalty, settle, track, effort and chatter terms are all active.
+    theta = space.initial() + jnp.asarray(np.linspace(-0.3, 0.2, space.n_params))
+    terms = tuning.evaluate(problem, space.gains(theta))["terms"]
+    for name in ("settle", "track", "voltage", "effort", "chatter"):
+        assert float(terms[name]) > 0.0, name
+    grad = np.asarray(jax.jit(jax.grad(cost))(theta))
+    h = 1e-5
+    fd = np.array(
+        [(float(cost(theta.at[i].add(h))) - float(cost(theta.at[i].add(-h)))) / (2 * h) for i in range(theta.size)]
+    )
+    assert np.all(np.isfinite(grad))
+    scale = np.max(np.abs(fd))
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6 * scale)
+
+
+def _paper_for(problem):
+    g = jf.SMCGains.paper()
+    return g.lam, g.k, problem.eps_for(g.k)
+
+
+def test_tune_compiles_once_and_reduces_cost(problem):
+    res = tuning.tune(problem, iterations=6, progress=False)
+    costs = [h["cost"] for h in res.history]
+    assert len(costs) == 6
+    assert res.compilations == 1
+    assert res.n_simulations == 6 and res.n_rejected == 0
+    assert costs[-1] < 0.7 * costs[0]
+    # The summary is re-simulated with jf.simulate at the problem's dt.
+    assert res.summary["tuned"]["cost"] == pytest.approx(min(costs), rel=1e-9)
+    assert res.summary["initial"]["peak_voltage_V"] == pytest.approx(res.history[0]["peak_voltage_V"], rel=1e-9)
+
+
+def test_mask_fixes_gains(problem):
+    res = tuning.tune(problem, iterations=2, free_lam=False, free_k=[True, False, False], progress=False)
+    assert res.space.names() == ["log_k_theta"]
+    g = res.history[-1]["gains"]
+    assert g["lam"] == pytest.approx([10.0, 10.0, 10.0])
+    assert g["k"][1:] == pytest.approx([0.1, 0.01])
+    assert g["k"][0] != pytest.approx(10.0)
+
+
+def test_non_finite_step_is_rejected_and_retried(problem):
+    def fragile(prob, gains, plant=None):
+        out = tuning.evaluate(prob, gains, plant)
+        # A cost that is NaN once k_theta has dropped below 9 m/s^2 (a first full step gets there).
+        out["cost"] = jnp.where(gains.k[0] < 9.0, jnp.nan, out["cost"])
+        return out
+
+    res = tuning.tune(problem, iterations=3, evaluate_fn=fragile, progress=False, max_retries=3)
+    assert res.n_rejected >= 1
+    assert res.compilations == 1
+    assert all(math.isfinite(h["cost"]) for h in res.history)
+    assert any(h.get("retried") for h in res.history)
+    assert all(h["gains"]["k"][0] >= 9.0 for h in res.history)
+    assert res.n_simulations == 3 + 2 * res.n_rejected or res.n_simulations > 3
+
+
+def test_resume_continues_from_checkpoint(problem, tmp_path):
+    full = tuning.tune(problem, iterations=5, progress=False)
+    ckpt = tmp_path / "checkpoint.json"
+
+    def interrupt(rec):
+        if rec["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tuning.tune(problem, iterations=5, checkpoint_path=ckpt, checkpoint_every=100, callback=interrupt,
+                    progress=False)  # fmt: skip
+    saved = json.loads(ckpt.read_text())
+    assert saved["iteration"] == 3 and len(saved["history"]) == 3
+    resumed = tuning.tune(problem, iterations=5, checkpoint_path=ckpt, resume=True, progress=False)
+    assert [h["iteration"] for h in resumed.history] == list(range(5))
+    np.testing.assert_allclose([h["cost"] for h in resumed.history], [h["cost"] for h in full.history], rtol=1e-10)
+    assert resumed.summary["iterations"] == 5
+    # A checkpoint of another problem is refused.
+    with pytest.raises(ValueError, match="different problem"):
+        tuning.tune(problem.replace(u_limit=(10.0, 150.0, 150.0)), iterations=6, checkpoint_path=ckpt, resume=True,
+                    progress=False)  # fmt: skip
+
+
+def test_robust_tuning_over_a_batch_of_plants(problem):
+    params = jf.LinkParams.paper()
+    batch = [params.replace(E=params.E * f) for f in (0.98, 1.0, 1.02)]
+    plants = jax.vmap(lambda p: jf.build_model(p))(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *batch))
+    g = jf.SMCGains(*_paper_for(problem))
+    mean = tuning.evaluate_batch_plants(problem, g, plants, "mean")
+    cvar = tuning.evaluate_batch_plants(problem, g, plants, "cvar", 0.6)
+    assert mean["plant_costs"].shape == (3,)
+    assert float(cvar["cost"]) >= float(mean["cost"])
+    # A mismatched plant excites the modes that the nominal one leaves at rest.
+    assert float(jnp.max(mean["max_modal_tip_m"])) > 1e-12
+    res = tuning.tune(problem, iterations=2, plants=plants, risk="cvar", cvar_alpha=0.5, progress=False)
+    assert res.compilations == 1 and len(res.history) == 2
+
+
+def test_lbfgs_option_counts_line_search_simulations(problem):
+    res = tuning.tune(problem, iterations=3, optimizer="lbfgs", progress=False)
+    assert res.history[-1]["cost"] < res.history[0]["cost"]
+    assert res.n_simulations >= 3
+    assert res.compilations == 1
+
+
+def test_bad_settings_name_the_parameter(problem):
+    with pytest.raises(ValueError, match=r"tuner\.optimizer"):
+        tuning.tune(problem, iterations=1, optimizer="sgd", progress=False)
+    with pytest.raises(ValueError, match="free_lam"):
+        tuning.tune(problem, iterations=1, free_lam=[True, False], progress=False)
+    with pytest.raises(ValueError, match=r"problem\.eps_rate"):
+        problem.replace(eps_rate=5000.0).validate()
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "job.toml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[cost]\nw_settle = 1.0\nw_bogus = 2.0\n", "cost.w_bogus"),
+        ("[limits]\nmotor_V = -10.0\n", "limits.motor_V"),
+        ("[limits]\npzt_V = [200.0, -1.0]\n", "limits.pzt_V[1]"),
+        ("[tuner]\niterations = 'many'\n", "tuner.iterations"),
+        ("[nonsense]\nx = 1\n", "[nonsense]"),
+        ("[problem]\ndt = 0.3\n", "problem.dt"),
+    ],
+)
+def test_config_errors_exit_2_naming_the_key(tmp_path, capsys, text, needle):
+    out = tmp_path / "out"
+    assert main(["tune", "--config", _write(tmp_path, text), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()  # refused before any computation
+
+
+def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
+    cfg = _write(tmp_path, "[problem]\nt_final = 0.5\n[tuner]\niterations = 3\ncheckpoint_every = 1\n")
+    out = tmp_path / "run"
+    assert main(["tune", "--config", cfg, "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "paper gains" in text and "tuned" in text and "peak PZT 2" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"initial", "tuned", "dt", "t_final", "switching", "u_limit_V", "iterations", "wall_time_s"}
+    for key in ("initial", "tuned"):
+        assert set(summary[key]) == {"gains", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error",
+                                     "cost"}  # fmt: skip
+        assert set(summary[key]["gains"]) == {"lam", "k", "eps"}
+        assert len(summary[key]["peak_voltage_V"]) == 3
+    assert summary["u_limit_V"] == [10.0, 200.0, 200.0]
+    assert summary["iterations"] == 3 and summary["dt"] == 1e-3 and summary["t_final"] == 0.5
+    assert summary["tuned"]["cost"] < summary["initial"]["cost"]
+    for name in ("history.json", "response.png", "cost_history.png", "checkpoint.json"):
+        assert (out / name).stat().st_size > 0
+    assert main(["tune", "--config", cfg, "--out", str(out), "--quiet", "--resume", "--iterations", "5"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    history = json.loads((out / "history.json").read_text())["history"]
+    assert summary["iterations"] == 5 and len(history) == 5
