@@ -17,6 +17,7 @@ TINY = bench.Sizes(
     t_final=0.01,
     dt=1e-4,
     batch_sizes=(2, 4),
+    batch_t_final=0.005,
     grad_t_final=0.2,
     mc_samples=3,
     mc_t_final=0.2,
@@ -70,9 +71,10 @@ def test_jaxflex_rows_agree_without_baselines(jaxflex_only):
         assert len(e["runs_s"]) == TINY.repeats
         assert e["disagreement"] <= bench.AGREEMENT_RTOL
     assert single["n_steps"] == round(TINY.t_final / TINY.dt)
+    assert results["rows"]["batch"]["n_steps"] == round(TINY.batch_t_final / TINY.dt)
     for batch, size in zip(results["rows"]["batch"]["batches"], TINY.batch_sizes):
         assert batch["batch"] == size
-        assert batch["trajectory_steps"] == size * single["n_steps"]
+        assert batch["trajectory_steps"] == size * results["rows"]["batch"]["n_steps"]
         assert all(e["disagreement"] <= bench.AGREEMENT_RTOL for e in batch["entries"])
     assert results["all_agree"]
     assert all(c["ok"] for c in results["agreement"])

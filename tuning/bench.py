@@ -77,23 +77,28 @@ class Sizes:
     """Problem sizes and repetitions of one benchmark run.
 
     Attributes:
-        t_final, dt: horizon and RK4 step of rows 1 and 2 [s].
-        batch_sizes: batch sizes of row 2.
+        t_final, dt: horizon and RK4 step of row 1 [s] (and row 2's step).
+        batch_sizes: batch sizes of row 2; batch_t_final its horizon [s] (shorter than row 1's
+            so that the 4096 batch fits the run's time: row 2 is reported per trajectory-step).
         grad_t_final: horizon of row 3's tuning problem [s] (its dt is the problem's default).
-        mc_samples: Monte Carlo samples of row 4; mc_t_final its horizon [s].
+        mc_samples: Monte Carlo samples of row 4; mc_t_final its horizon [s] (``None``: the
+            default problem's); mc_repeats its timed runs after the first (compiling) one.
         tune_iterations: iterations of row 5 (``None``: the tuner's default); tune_t_final
             its horizon (``None``: the default problem's).
-        repeats: timed runs per measurement (after one warm-up run); the median is reported.
-        slow_repeats: timed runs of the slow baselines (solve_ivp, python-control, numpy loop).
+        repeats: timed runs per measurement (after a warm-up run); the median is reported.
+        slow_repeats: timed runs of the slow entries (solve_ivp, python-control, the numpy
+            loop, the batches, central differences).
         label: ``"full"``, ``"quick"`` or ``"custom"``.
     """
 
     t_final: float = 2.0
     dt: float = 1e-4
     batch_sizes: tuple[int, ...] = (512, 4096)
+    batch_t_final: float = 0.5
     grad_t_final: float | None = None
     mc_samples: int = 4096
     mc_t_final: float | None = None
+    mc_repeats: int = 2
     tune_iterations: int | None = None
     tune_t_final: float | None = None
     repeats: int = 7
@@ -111,9 +116,11 @@ class Sizes:
         return cls(
             t_final=2.0,
             batch_sizes=(64, 512),
+            batch_t_final=0.1,
             grad_t_final=10.0,
             mc_samples=256,
             mc_t_final=10.0,
+            mc_repeats=1,
             tune_iterations=10,
             tune_t_final=10.0,
             repeats=3,
@@ -128,8 +135,10 @@ class Sizes:
             raise ValueError(f"bench: batch sizes must be positive integers, got {self.batch_sizes!r}")
         if self.mc_samples < 1:
             raise ValueError(f"bench: mc_samples must be >= 1, got {self.mc_samples!r}")
-        if self.repeats < 1 or self.slow_repeats < 1:
-            raise ValueError(f"bench: repeats must be >= 1, got {self.repeats!r}, {self.slow_repeats!r}")
+        if min(self.repeats, self.slow_repeats, self.mc_repeats) < 1:
+            raise ValueError(
+                f"bench: repeats must be >= 1, got {self.repeats!r}, {self.slow_repeats!r}, {self.mc_repeats!r}"
+            )
 
 
 # --------------------------------------------------------------------------------------
@@ -637,12 +646,12 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
         x_ref = np.asarray(x_ref)
         scale = np.max(np.abs(x_ref), axis=0)
         scale = np.where(scale > 0, scale, 1.0)
-        t = time_call(lambda gj=gj: vmapped(*gj), sizes.slow_repeats)
+        t = time_call(lambda gj=gj: vmapped(*gj), sizes.slow_repeats, warmup=0)
         res["entries"].append(_entry("jaxflex vmap, one device", t, compile_s=c, disagreement=0.0))
         sharded, n_dev = _sharded_args([lam, k, eps])
         if sharded:
             c, x = compile_time(lambda sharded=sharded: vmapped(*sharded))
-            t = time_call(lambda sharded=sharded: vmapped(*sharded), sizes.slow_repeats)
+            t = time_call(lambda sharded=sharded: vmapped(*sharded), sizes.slow_repeats, warmup=0)
             res["entries"].append(
                 _entry(
                     f"jaxflex vmap, sharded over {n_dev} CPU devices",
@@ -656,7 +665,7 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
                 f"JAX sees {n_dev} device(s): start with --cpu-devices N (N > 1 dividing the batch) to shard"
             )
         c, x = compile_time(lambda gj=gj: probe(*gj))
-        t = time_call(lambda gj=gj: probe(*gj), sizes.slow_repeats)
+        t = time_call(lambda gj=gj: probe(*gj), sizes.slow_repeats, warmup=0)
         res["entries"].append(
             _entry(
                 "probe: state-major batched RK4, one device (not jaxflex API)",
@@ -670,7 +679,7 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
 
             args = _numba_args(loop, lam, k, eps)
             c, x = compile_time(lambda args=args: rk4_batch(*args, loop.dt, loop.n_steps))
-            t = time_call(lambda args=args: rk4_batch(*args, loop.dt, loop.n_steps), sizes.slow_repeats)
+            t = time_call(lambda args=args: rk4_batch(*args, loop.dt, loop.n_steps), sizes.slow_repeats, warmup=0)
             res["entries"].append(
                 _entry(
                     f"numba RK4 loop, prange over {numba.get_num_threads()} threads",
@@ -771,15 +780,17 @@ def row_monte_carlo(sizes: Sizes) -> dict[str, Any]:
     n_elements = int(problem.model.nodal.shape[0]) // 2 - 1  # nodal holds 2 dofs per node
 
     def study():
-        return monte_carlo(gains, samples, problem, progress=False)
+        # One device: with several CPU devices (--cpu-devices) the sharded study does not
+        # return on jax 0.10 (its result never becomes ready); the batch row shards instead.
+        return monte_carlo(gains, samples, problem, progress=False, devices=1)
 
     t_first = time.perf_counter()
     result = study()
     t_first = time.perf_counter() - t_first
-    timing = time_call(study, sizes.slow_repeats, warmup=0)
+    timing = time_call(study, sizes.mc_repeats, warmup=0)
     builds = jax.jit(jax.vmap(lambda p: jf.build_model(p, n_elements, problem.model.n_modes)))
     c_build, _ = compile_time(lambda: builds(samples.params))
-    t_build = time_call(lambda: builds(samples.params), sizes.slow_repeats)
+    t_build = time_call(lambda: builds(samples.params), sizes.repeats)
 
     # Three samples re-run through jaxflex.simulate on their own built plant.
     worst = 0.0
@@ -994,12 +1005,9 @@ def run_benchmarks(
         "baselines": baselines,
         "rows": {},
     }
-    loop = None
-    if "single" in rows or "batch" in rows:
-        loop = paper_loop(sizes.t_final, sizes.dt)
     steps = {
-        "single": lambda: row_single(loop, sizes, baselines),
-        "batch": lambda: row_batch(loop, sizes, baselines),
+        "single": lambda: row_single(paper_loop(sizes.t_final, sizes.dt), sizes, baselines),
+        "batch": lambda: row_batch(paper_loop(sizes.batch_t_final, sizes.dt), sizes, baselines),
         "gradient": lambda: row_gradient(sizes),
         "monte_carlo": lambda: row_monte_carlo(sizes),
         "tune": lambda: row_tune(sizes, out_dir if out_dir is not None else "."),
