@@ -116,8 +116,8 @@ SCHEMA: dict[str, dict[str, tuple[Callable[[str, Any], Any], Any]]] = {
     "tuner": {
         "optimizer": (_choice(("adam", "lbfgs")), "adam"),
         "iterations": (_num(0, 100000, integer=True), 150),
-        "learning_rate": (_num(0.0, 10.0, lo_open=True), 0.2),
-        "lr_decay": (_num(0.0, 1.0, lo_open=True), 0.98),
+        "learning_rate": (_num(0.0, 10.0, lo_open=True), 0.3),
+        "lr_decay": (_num(0.0, 1.0, lo_open=True), 0.97),
         "free_lam": (_list(_boolean, _N_CH, scalar_ok=True), [True] * _N_CH),
         "free_k": (_list(_boolean, _N_CH, scalar_ok=True), [True] * _N_CH),
         "tune_eps": (_boolean, False),

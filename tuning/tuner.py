@@ -209,8 +209,8 @@ def tune(
     *,
     iterations: int = 150,
     optimizer: str = "adam",
-    learning_rate: float = 0.2,
-    lr_decay: float = 0.98,
+    learning_rate: float = 0.3,
+    lr_decay: float = 0.97,
     free_lam: Any = True,
     free_k: Any = True,
     tune_eps: bool = False,
@@ -234,7 +234,7 @@ def tune(
         initial: starting gains (default ``jf.SMCGains.paper()`` with ε from the problem's rule).
         iterations: optimiser updates in total (a resumed run counts the earlier ones).
         optimizer: ``"adam"`` (default) or ``"lbfgs"``.
-        learning_rate: Adam's initial step in log-gain units (0.2 ≈ 22% per step).
+        learning_rate: Adam's initial step in log-gain units (0.3 ≈ 35% per step).
         lr_decay: Adam's step shrinks by this factor every iteration (floor: 1e-3 of it).
         free_lam, free_k: bool or one bool per channel; False fixes that gain.
         tune_eps: also optimise each channel's switching rate k/ε (bounded for stability).
