@@ -68,10 +68,17 @@ class SMCGains:
 
     @classmethod
     def create(cls, lam: Any, k: Any, eps: Any, *, dtype: Any = None) -> SMCGains:
-        """Gains from array-likes; scalars are broadcast to the length of the others."""
+        """Gains from array-likes, broadcast to a common shape.
+
+        Scalars broadcast to the length of the others; arrays with leading batch axes,
+        e.g. shape (n_sets, n_channels), give a batch of gain sets for ``jax.vmap``.
+        """
         dtype = dtype or jnp.result_type(float)
-        n = max(np.size(lam), np.size(k), np.size(eps))
-        return cls(*(jnp.broadcast_to(jnp.asarray(g, dtype=dtype), (n,)) for g in (lam, k, eps)))
+        arrays = [jnp.asarray(g, dtype=dtype) for g in (lam, k, eps)]
+        shape = jnp.broadcast_shapes(*(a.shape for a in arrays))
+        if not shape:
+            shape = (1,)
+        return cls(*(jnp.broadcast_to(a, shape) for a in arrays))
 
     def validate(self, n_channels: int | None = None) -> None:
         """Raise ``ValueError`` for wrong shapes or non-positive / non-finite gains."""

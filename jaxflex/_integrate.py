@@ -151,19 +151,29 @@ def _check_step_size(model, decoupling, gains, switching, plant, dt, u_limit):
     limit = max_stable_dt(model, decoupling, gains, switching, plant, u_limit)
     if dt <= limit * (1 + 1e-12):
         return
-    lam = np.asarray(gains.lam, dtype=float)
-    reason = f"the fastest closed-loop rate is {RK4_STABILITY_LIMIT / limit:.4g} 1/s"
+    fastest = RK4_STABILITY_LIMIT / limit
+    reason = f"the fastest closed-loop rate is {fastest:.4g} 1/s"
+    remedy = "a larger gains.eps or smaller gains"
+    if u_limit is not None and np.any(np.isfinite(np.asarray(u_limit, dtype=float))):
+        open_loop = np.max(np.abs(np.linalg.eigvals(np.asarray(plant.A, dtype=float))))
+        if open_loop >= 0.999 * fastest:
+            reason = (
+                f"the open-loop plant's fastest mode is {open_loop:.4g} rad/s, which governs while u_limit "
+                "saturates the inputs"
+            )
+            remedy = "no u_limit"
     if switching != "sign":
         rate = np.asarray(gains.k, dtype=float) / np.asarray(gains.eps, dtype=float)
         i = int(np.argmax(rate))
-        if rate[i] >= max(lam.max(), 0.5 * RK4_STABILITY_LIMIT / limit):
+        if rate[i] >= 0.999 * fastest:
             reason = (
                 f"channel {i} switches at the rate k/eps = {fmt(gains.k[i])}/{fmt(gains.eps[i])} = {rate[i]:.4g} 1/s, "
                 f"so k*dt/eps = {rate[i] * dt:.3g}"
             )
+            remedy = "a larger gains.eps"
     raise ValueError(
         f"dt = {dt:g} s is beyond RK4's stability limit: {reason}, and dt times that rate must stay "
-        f"below {RK4_STABILITY_LIMIT}. Use dt <= {limit:.4g} s (or a larger gains.eps)."
+        f"below {RK4_STABILITY_LIMIT}. Use dt <= {limit:.4g} s (or {remedy})."
     )
 
 

@@ -110,7 +110,7 @@ def build_model(
 
     Example:
         >>> model = build_model(LinkParams.paper())
-        >>> model.omega  # rad/s, about [84.5, 529.7]
+        >>> model.omega  # rad/s, about [84.86, 531.83]
     """
     if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= 4:
         raise ValueError(f"n_modes must be an integer from 1 to 4, got {n_modes!r}")

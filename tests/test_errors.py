@@ -75,7 +75,9 @@ def test_step_size_with_saturation_includes_plant_rates(setup):
     slow = jf.SMCGains.create(1.0, [1.0, 1e-3, 1e-4], [1.0, 1e-3, 1e-4])
     limit = jf.max_stable_dt(model, dec, slow, u_limit=jnp.array([10.0, 200.0, 200.0]))
     assert limit < jf.max_stable_dt(model, dec, slow)
-    with pytest.raises(ValueError, match="the fastest closed-loop rate is"):
+    with pytest.raises(
+        ValueError, match=r"the open-loop plant's fastest mode is 13\d\d rad/s, which governs while u_limit"
+    ):
         sim(setup, gains=slow, t_final=1.0, dt=4e-3, u_limit=jnp.array([10.0, 200.0, 200.0]))
 
 

@@ -225,3 +225,11 @@ def test_metrics(setup):
     short = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-3)
     assert float(jf.joint_settle_time(short, y_ref)) == np.inf  # not settled within the horizon
     assert float(jf.settle_time(t, jnp.full(t.shape, 1.0), 1.0)) == 0.0
+
+
+def test_gains_create_broadcasts_batches():
+    single = jf.SMCGains.create(10.0, [10.0, 0.1, 0.01], 1e-3)
+    assert single.lam.shape == single.k.shape == single.eps.shape == (3,)
+    batch = jf.SMCGains.create(jnp.array([[5.0], [10.0]]), jnp.array([10.0, 0.1, 0.01]), 1e-3)
+    assert batch.lam.shape == batch.k.shape == batch.eps.shape == (2, 3)
+    np.testing.assert_array_equal(np.asarray(batch.lam[1]), 10.0)
