@@ -1,0 +1,84 @@
+"""The uncertainty distribution: defaults, reproducibility, bounds and clear errors."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import jaxflex as jf
+from tuning.sampling import DEFAULT_RELATIVE, Uncertainty, sample
+
+
+def test_same_key_same_samples_and_prefix_property():
+    a = sample(jax.random.key(3), 50)
+    b = sample(jax.random.key(3), 50)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # Sample i depends on (key, i) only: a shorter draw and an offset draw are slices of it.
+    head = sample(jax.random.key(3), 20)
+    tail = sample(jax.random.key(3), 30, start=20)
+    np.testing.assert_array_equal(np.asarray(head.params.E), np.asarray(a.params.E[:20]))
+    np.testing.assert_array_equal(np.asarray(tail.params.d31), np.asarray(a.params.d31[20:]))
+    other = sample(jax.random.key(4), 50)
+    assert not np.allclose(np.asarray(other.params.E), np.asarray(a.params.E))
+
+
+def test_uniform_spreads_stay_within_their_half_widths():
+    nominal = jf.LinkParams.paper()
+    s = sample(jax.random.key(0), 2000)
+    for name, spread in DEFAULT_RELATIVE.items():
+        rel = np.asarray(getattr(s.params, name)) / np.asarray(getattr(nominal, name)) - 1.0
+        assert np.all(np.abs(rel) <= spread * (1 + 1e-12)), name
+        # Uniform on [-spread, spread]: the extremes are reached and the std is spread / sqrt(3).
+        assert np.abs(rel).max() > 0.95 * spread, name
+        np.testing.assert_allclose(rel.std(), spread / np.sqrt(3), rtol=0.1, err_msg=name)
+        np.testing.assert_allclose(np.asarray(s.deviation[name]), rel, rtol=1e-9, atol=1e-15)
+    shift = np.asarray(s.params.r_s) - np.asarray(nominal.r_s)
+    np.testing.assert_allclose(np.asarray(s.params.r_e) - np.asarray(s.params.r_s), 0.025, rtol=1e-9)
+    assert np.all(np.abs(shift) <= 1e-3 + 1e-15) and np.abs(shift).max() > 0.9e-3
+    # Fields without a spread keep their nominal value.
+    np.testing.assert_array_equal(np.asarray(s.params.L), 1.1)
+    np.testing.assert_array_equal(np.asarray(s.tip_deflection), 0.0)
+    s.params.validate()
+
+
+def test_normal_kind_is_truncated_and_conditions_are_drawn():
+    unc = Uncertainty(
+        relative={"E": 0.1}, patch_shift_m=0.0, kind="normal", tip_deflection_m=2e-3, disturbance_torque_Nm=0.01
+    )
+    s = sample(jax.random.key(1), 4000, unc)
+    rel = np.asarray(s.params.E) / 6.9e10 - 1
+    assert np.abs(rel).max() <= 0.3 + 1e-12
+    np.testing.assert_allclose(rel.std(), 0.1, rtol=0.08)
+    np.testing.assert_allclose(np.asarray(s.tip_deflection).std(), 2e-3, rtol=0.08)
+    np.testing.assert_allclose(np.asarray(s.disturbance_torque).std(), 0.01, rtol=0.08)
+    np.testing.assert_array_equal(np.asarray(s.params.rho), 2700.0)
+    assert set(s.deviation) == {"E"}
+
+
+@pytest.mark.parametrize(
+    ("unc", "message"),
+    [
+        (Uncertainty(relative={"Young": 0.1}), "unknown or fixed field 'Young'"),
+        (Uncertainty(relative={"r_s": 0.1}), "patch_shift_m"),
+        (Uncertainty(relative={"E": 1.5}), r"relative\['E'\] = 1.5 must lie in \[0, 1\)"),
+        (Uncertainty(relative={"xi": 0.5}, kind="normal"), "3 sigma"),
+        (Uncertainty(kind="gauss"), "kind must be one of"),
+        (Uncertainty(tip_deflection_m=-1.0), "tip_deflection_m must be a finite number >= 0"),
+        (Uncertainty(noise_std=[1.0, -1.0]), "noise_std"),
+    ],
+)
+def test_bad_distributions_name_the_field(unc, message):
+    with pytest.raises(ValueError, match=message):
+        sample(jax.random.key(0), 4, unc)
+
+
+def test_non_physical_samples_are_refused_before_simulation():
+    # Patches 25 mm from the hub shifted by up to 20 cm would leave the beam.
+    nominal = jf.LinkParams.paper()
+    unc = Uncertainty(relative={}, patch_shift_m=0.2)
+    with pytest.raises(ValueError, match="not physical"):
+        sample(jax.random.key(0), 200, unc, nominal)
+    with pytest.raises(ValueError, match="positive integer"):
+        sample(jax.random.key(0), 0)

@@ -1,0 +1,328 @@
+"""``jaxflex montecarlo``: robustness of a gain set over sampled plants.
+
+Writes ``summary.json`` (pass rate, failures, statistics, sensitivities, settings),
+``samples.npz`` and ``samples.csv`` (one row per sample: metrics and sampled deviations),
+``histograms.png`` and ``scatter.png`` (the metrics against the sampled parameters they
+depend on most, by rank correlation) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import pathlib
+import sys
+from typing import Any
+
+import numpy as np
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "montecarlo",
+        help="Monte Carlo robustness of SMC gains over sampled plants (pass rate, statistics, plots)",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument("--samples", type=_positive_int, default=4096, help="number of sampled plants (default 4096)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed: same seed, same numbers (default 0)")
+    p.add_argument(
+        "--gains",
+        type=pathlib.Path,
+        default=None,
+        help="JSON with the gains: a `jaxflex tune` summary.json (its tuned gains), a montecarlo summary.json, "
+        "or {lam, k, eps}; default: the paper's gains",
+    )
+    p.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
+    p.add_argument("--t-final", type=float, default=None, help="horizon [s] (default: the tuning problem's, 40 s)")
+    p.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: the tuning problem's, 1 ms)")
+    p.add_argument("--batch-size", type=_positive_int, default=1024, help="samples per compiled batch (1024)")
+    p.add_argument("--engine", choices=("stream", "simulate"), default="stream", help="integration engine")
+    p.add_argument("--kind", choices=("uniform", "normal"), default="uniform", help="distribution of the spreads")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply every default spread by this factor")
+    p.add_argument("--tip-deflection-mm", type=float, default=0.0, help="spread of an initial tip deflection [mm]")
+    p.add_argument("--disturbance-nm", type=float, default=0.0, help="spread of a constant joint torque [N m]")
+    p.add_argument(
+        "--noise-std", type=float, nargs="+", default=None, help="sensor noise std per state (one value or one each)"
+    )
+    p.add_argument("--max-modal-tip-mm", type=float, default=5.0, help="spec: peak modal tip contribution [mm]")
+    p.add_argument("--settle-time", type=float, default=None, help="spec: latest settle time [s] (default: horizon)")
+    p.add_argument("--saturate", action="store_true", help="clip the applied voltages at the limits")
+    p.add_argument(
+        "--host-devices",
+        type=_positive_int,
+        default=None,
+        help="on a CPU, split it into this many JAX devices to use every core (default: the CPU count)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _set_host_devices(n: int | None) -> None:
+    """Ask for ``n`` CPU devices; only possible before JAX's first computation."""
+    import jax
+
+    n = os.cpu_count() or 1 if n is None else n
+    try:
+        jax.config.update("jax_num_cpu_devices", int(n))
+    except RuntimeError as exc:  # backend already initialised: keep what there is
+        print(f"jaxflex montecarlo: note: {exc}", file=sys.stderr)
+
+
+def load_gains(path: pathlib.Path | None, n_channels: int):
+    """Gains from a tune or montecarlo summary.json, or a {lam, k, eps} file; None: paper gains."""
+    import jaxflex as jf
+
+    if path is None:
+        return jf.SMCGains.paper(n_channels - 1), "paper"
+    try:
+        data = json.loads(pathlib.Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"--gains: file {str(path)!r} not found") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--gains: {str(path)!r} is not JSON ({exc})") from None
+    for where in (("tuned", "gains"), ("gains",), ()):
+        node: Any = data
+        for key in where:
+            node = node.get(key) if isinstance(node, dict) else None
+        if isinstance(node, dict) and all(k in node for k in ("lam", "k", "eps")):
+            break
+    else:
+        raise ValueError(f"--gains: {str(path)!r} holds no gains (expected tuned.gains, gains or lam/k/eps)")
+    try:
+        gains = jf.SMCGains.create(node["lam"], node["k"], node["eps"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--gains: bad gains in {str(path)!r}: {exc}") from None
+    gains.validate(n_channels)
+    return gains, str(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    _set_host_devices(args.host_devices)
+    import jax
+
+    import jaxflex as jf
+
+    from .montecarlo import Spec, monte_carlo
+    from .problem import default_problem
+    from .sampling import DEFAULT_PATCH_SHIFT_M, DEFAULT_RELATIVE, Uncertainty, sample
+
+    for name in ("t_final", "dt", "scale", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm"):
+        value = getattr(args, name)
+        if value is not None and (not math.isfinite(value) or value < 0 or (value == 0 and name in ("t_final", "dt"))):
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got {value}")
+    overrides = {"saturate": bool(args.saturate)}
+    if args.t_final is not None:
+        overrides["t_final"] = args.t_final
+    if args.dt is not None:
+        overrides["dt"] = args.dt
+    problem = default_problem(**overrides)
+    gains, source = load_gains(args.gains, problem.n_channels)
+    uncertainty = Uncertainty(
+        relative={k: v * args.scale for k, v in DEFAULT_RELATIVE.items()},
+        patch_shift_m=DEFAULT_PATCH_SHIFT_M * args.scale,
+        kind=args.kind,
+        tip_deflection_m=args.tip_deflection_mm * 1e-3,
+        disturbance_torque_Nm=args.disturbance_nm,
+        noise_std=None
+        if args.noise_std is None
+        else (args.noise_std[0] if len(args.noise_std) == 1 else args.noise_std),
+    )
+    uncertainty.validate(problem.model.n_states)
+    spec = Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3)
+    samples = sample(jax.random.key(args.seed), args.samples, uncertainty)
+    result = monte_carlo(
+        gains,
+        samples,
+        problem,
+        uncertainty=uncertainty,
+        spec=spec,
+        batch_size=args.batch_size,
+        engine=args.engine,
+        progress=not args.no_progress,
+    )
+    summary = dict(result.summary)
+    summary.update(seed=args.seed, gains_source=source, devices=[str(d) for d in jax.devices()[: summary["n_devices"]]])
+    out = pathlib.Path(args.out)
+    jf.io.atomic_write_json(out / "summary.json", summary)
+    write_tables(result, out)
+    plot_histograms(result, out / "histograms.png")
+    plot_scatter(result, out / "scatter.png")
+    _print_report(summary)
+    return 0
+
+
+def _table(result) -> dict[str, np.ndarray]:
+    from .montecarlo import _columns, deviation_columns
+
+    ps = result.per_sample
+    n_modes = ps["max_modal_tip_m"].shape[1]
+    cols = {"index": ps["index"], "passed": ps["passed"].astype(int), "diverged": ps["diverged"].astype(int)}
+    dt = result.summary["dt"]
+    cols["diverged_at_s"] = np.where(ps["diverged"], ps["diverged_step"] * dt, np.inf)
+    cols.update(_columns(ps, n_modes))
+    cols.update({f"dev_{k}": v for k, v in deviation_columns(result.deviation).items()})
+    return cols
+
+
+def write_tables(result, out: pathlib.Path) -> None:
+    """``samples.npz`` (arrays as computed) and ``samples.csv`` (one row per sample)."""
+    import jaxflex as jf
+
+    arrays = {f"metric_{k}": np.asarray(v) for k, v in result.per_sample.items()}
+    arrays.update({f"deviation_{k}": np.asarray(v) for k, v in result.deviation.items()})
+    with jf.io.atomic_open(out / "samples.npz", "wb") as fh:
+        np.savez(fh, **arrays)
+    cols = _table(result)
+    text = io.StringIO()
+    writer = csv.writer(text)
+    writer.writerow(list(cols))
+    for row in zip(*cols.values()):
+        writer.writerow([f"{v:.10g}" if isinstance(v, (float, np.floating)) else int(v) for v in row])
+    jf.io.atomic_write_text(out / "samples.csv", text.getvalue())
+
+
+def plot_histograms(result, path: pathlib.Path) -> None:
+    """Histograms of the metrics, passing samples and failing (not diverged) ones stacked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import jaxflex as jf
+
+    from .montecarlo import _columns
+
+    ps, sm = result.per_sample, result.summary
+    n_modes = ps["max_modal_tip_m"].shape[1]
+    cols = _columns(ps, n_modes)
+    names = [k for k in cols if not k.startswith("abs_final_error_mode")]
+    limits = sm["u_limit_V"]
+    ok = ~ps["diverged"]
+    fig, axes = plt.subplots(2, math.ceil(len(names) / 2), figsize=(4.2 * math.ceil(len(names) / 2), 7.0))
+    for ax, name in zip(axes.flat, names):
+        x = cols[name]
+        log = name.startswith(("peak_voltage", "max_modal", "abs_final"))
+        good = ok & np.isfinite(x) & ((x > 0) if log else True)
+        if not np.any(good):
+            ax.set_title(f"{name}\n(no finite values)", fontsize=9)
+            continue
+        xs = np.log10(x[good]) if log else x[good]
+        bins = np.linspace(xs.min(), xs.max() + 1e-12, 40)
+        passed = ps["passed"][good]
+        ax.hist(
+            [xs[passed], xs[~passed]],
+            bins=bins,
+            stacked=True,
+            color=["tab:green", "tab:orange"],
+            label=["pass", "fail"],
+        )
+        if name.startswith("peak_voltage"):
+            j = ["motor", "pzt1", "pzt2", "pzt3", "pzt4"].index(name.split("_")[2])
+            ax.axvline(np.log10(limits[j]), color="k", ls="--", lw=1, label=f"limit {limits[j]:g} V")
+        if name.startswith("max_modal"):
+            ax.axvline(np.log10(sm["spec"]["max_modal_tip_m"]), color="k", ls="--", lw=1, label="spec")
+        ax.set_xlabel(("log10 " if log else "") + name, fontsize=9)
+        ax.set_ylabel("samples")
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(names) :]:
+        ax.axis("off")
+    fig.suptitle(
+        f"Monte Carlo, {sm['n_samples']} samples: pass {sm['pass_rate']:.1%}, "
+        f"diverged {sm['failures']['diverged']} (not shown)",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    jf.io.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def plot_scatter(result, path: pathlib.Path, top: int = 3) -> None:
+    """Key metrics against the ``top`` sampled deviations they correlate with most (Spearman)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import jaxflex as jf
+
+    from .montecarlo import _columns, deviation_columns
+
+    ps, sm = result.per_sample, result.summary
+    n_modes = ps["max_modal_tip_m"].shape[1]
+    cols = _columns(ps, n_modes)
+    devs = deviation_columns(result.deviation)
+    pzt = [k for k in cols if k.startswith("peak_voltage_pzt")]
+    metrics = [*pzt[:2], "settle_time_s", "max_modal_tip_mode1_m"]
+    if not devs:
+        return
+    fig, axes = plt.subplots(len(metrics), top + 1, figsize=(3.6 * (top + 1), 2.9 * len(metrics)), squeeze=False)
+    ranked_div = sorted(devs, key=lambda d: -abs(_div_corr(devs[d], ps["diverged"])))
+    for row, name in zip(axes, metrics):
+        sens = sm["sensitivity"].get(name, {})
+        ranked = sorted(sens, key=lambda d: -abs(sens[d]))[:top]
+        y = cols[name]
+        for ax, dev in zip(row, ranked):
+            x = devs[dev]
+            good = ~ps["diverged"] & np.isfinite(y)
+            ax.scatter(x[good & ps["passed"]], y[good & ps["passed"]], s=3, c="tab:green", label="pass")
+            ax.scatter(x[good & ~ps["passed"]], y[good & ~ps["passed"]], s=3, c="tab:orange", label="fail")
+            if name.startswith(("peak_voltage", "max_modal")) and np.any(y[good] > 0):
+                ax.set_yscale("log")
+            ax.set_xlabel(f"{dev} ({'m' if dev.startswith('patch') else 'relative'})", fontsize=8)
+            ax.set_ylabel(name, fontsize=8)
+            ax.set_title(f"Spearman {sens[dev]:+.2f}", fontsize=8)
+        ax = row[-1]
+        dev = ranked_div[0]
+        div = ps["diverged"]
+        ax.hist(
+            [devs[dev][~div], devs[dev][div]],
+            bins=30,
+            stacked=True,
+            color=["tab:blue", "tab:red"],
+            label=["finite", "diverged"],
+        )
+        ax.set_xlabel(f"{dev}", fontsize=8)
+        ax.set_title("divergence vs the most telling deviation", fontsize=8)
+        ax.legend(fontsize=7)
+    axes[0, 0].legend(fontsize=7, markerscale=3)
+    fig.suptitle("Metrics against the sampled parameters that matter most (diverged samples excluded)", fontsize=11)
+    fig.tight_layout()
+    jf.io.atomic_savefig(fig, path, dpi=100)
+    plt.close(fig)
+
+
+def _div_corr(x: np.ndarray, diverged: np.ndarray) -> float:
+    from .montecarlo import spearman
+
+    return spearman(x, diverged.astype(float)) if 0 < diverged.sum() < diverged.size else 0.0
+
+
+def _print_report(summary: dict) -> None:
+    f = summary["failures"]
+    print(
+        f"jaxflex montecarlo: {summary['n_samples']} samples on {summary['n_devices']} device(s), "
+        f"{summary['wall_time_s']:.1f} s"
+    )
+    print(f"  pass rate {summary['pass_rate']:.2%} ({summary['n_pass']} of {summary['n_samples']})")
+    volt = ", ".join(f"{k} {v}" for k, v in f["voltage"].items())
+    print(
+        f"  failures: diverged {f['diverged']}, over the voltage limit ({volt}), not settled {f['not_settled']}, "
+        f"late {f['settle_time']}, modal tip {f['modal_tip']}"
+    )
+    print(f"  {'metric':<28}{'mean':>12}{'p5':>12}{'p50':>12}{'p95':>12}{'worst':>12}")
+    for name, st in summary["stats"].items():
+        vals = "".join(
+            f"{st[k]:12.4g}" if st[k] is not None else f"{'-':>12}" for k in ("mean", "p5", "p50", "p95", "worst")
+        )
+        print(f"  {name:<28}{vals}")
