@@ -20,6 +20,7 @@ SUBCOMMAND_MODULES = [
     "jaxflex.reproduce",
     "tuning.cli",
     "tuning.bench",
+    "tuning.montecarlo_cli",
 ]
 
 
