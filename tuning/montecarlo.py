@@ -279,8 +279,8 @@ def _batch_fn(devices: tuple, engine: str, cfg: tuple, n_elements: int, n_modes:
         return _via_simulate(model, dec, gains, y_ref, u_limit, dt, plant, x0, cfg)
 
     batched = jax.vmap(one, in_axes=(None, 0))
-    if len(devices) == 1:
-        return jax.jit(batched), None
+    # shard_map even on one device: every device count then runs the same per-device
+    # program, so the numbers agree to the last bit, not just to round-off.
     mesh = Mesh(np.array(devices), (_AXIS,))
     sharded = jax.shard_map(batched, mesh=mesh, in_specs=(P(), P(_AXIS)), out_specs=P(_AXIS), check_vma=False)
     return jax.jit(sharded), mesh
@@ -353,14 +353,11 @@ def run_batch(setup: _Setup, items: tuple, devices: tuple) -> tuple[jax.Array, .
     Returns (peak_voltage, settle_time, max_modal_tip, final_error, diverged_step).
     """
     fn, mesh = _batch_fn(devices, setup.engine, setup.cfg, setup.n_elements, setup.n_modes, setup.cross)
-    if mesh is not None:
-        n = jax.tree_util.tree_leaves(items)[0].shape[0]
-        if n % len(devices):
-            raise ValueError(f"a batch of {n} samples cannot be split evenly over {len(devices)} devices")
-        items = jax.device_put(items, NamedSharding(mesh, P(_AXIS)))
-        rep = jax.device_put(setup.rep, NamedSharding(mesh, P()))
-    else:
-        rep = setup.rep
+    n = jax.tree_util.tree_leaves(items)[0].shape[0]
+    if n % len(devices):
+        raise ValueError(f"a batch of {n} samples cannot be split evenly over {len(devices)} devices")
+    items = jax.device_put(items, NamedSharding(mesh, P(_AXIS)))
+    rep = jax.device_put(setup.rep, NamedSharding(mesh, P()))
     return fn(rep, items)
 
 

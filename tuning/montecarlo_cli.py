@@ -13,7 +13,6 @@ import csv
 import io
 import json
 import math
-import os
 import pathlib
 import sys
 from typing import Any
@@ -62,7 +61,7 @@ def register(subparsers) -> None:
         "--host-devices",
         type=_positive_int,
         default=None,
-        help="on a CPU, split it into this many JAX devices to use every core (default: the CPU count)",
+        help="on a CPU, split it into this many JAX devices (default 1; more can deadlock XLA 0.10's CPU runtime)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -72,7 +71,8 @@ def _set_host_devices(n: int | None) -> None:
     """Ask for ``n`` CPU devices; only possible before JAX's first computation."""
     import jax
 
-    n = os.cpu_count() or 1 if n is None else n
+    if n is None or n == 1:
+        return
     try:
         jax.config.update("jax_num_cpu_devices", int(n))
     except RuntimeError as exc:  # backend already initialised: keep what there is

@@ -1,0 +1,99 @@
+"""Sharded Monte Carlo on 4 (forced host) devices equals the single-device numbers.
+
+Runs in a subprocess, because the device count is fixed when JAX starts. The CPU
+concurrency-optimised scheduler is switched off there: with several host devices XLA
+0.10's CPU runtime can deadlock on the FEM build otherwise (README, Monte Carlo section).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent(
+    """
+    import json
+    import jax
+    import numpy as np
+    from jax.sharding import NamedSharding
+
+    import jaxflex as jf
+    from tuning import montecarlo as mc
+    from tuning.problem import default_problem
+    from tuning.sampling import Uncertainty, sample
+
+    assert len(jax.devices()) == 4, jax.devices()
+    problem = default_problem(t_final=0.5, dt=1e-3)
+    gains = jf.SMCGains.create([10.0] * 3, [10.0, 0.1, 0.01], [0.1, 1e-3, 1e-4])
+    samples = sample(jax.random.key(11), 15, Uncertainty(relative={"J_m": 0.1}, patch_shift_m=0.0))
+    one = mc.monte_carlo(gains, samples, problem, devices=1, batch_size=4, progress=False)
+    four = mc.monte_carlo(gains, samples, problem, devices=4, batch_size=4, progress=False)
+    # The default spreads too: there unstable samples amplify round-off, so report it only.
+    wide = sample(jax.random.key(11), 15)
+    w1 = mc.monte_carlo(gains, wide, problem, devices=1, batch_size=4, progress=False).per_sample
+    w4 = mc.monte_carlo(gains, wide, problem, devices=4, batch_size=4, progress=False).per_sample
+    ok = ~w1["diverged"]
+    wide_rel = float(np.max(np.abs(w1["peak_voltage_V"][ok] - w4["peak_voltage_V"][ok]) / w1["peak_voltage_V"][ok]))
+    rel = {}
+    for k, a in one.per_sample.items():
+        a, b = np.asarray(a, float), np.asarray(four.per_sample[k], float)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), k
+        fin = np.isfinite(a)
+        assert np.array_equal(a[~fin], b[~fin], equal_nan=True), k
+        # Lengths are compared relative to at least 1 nm: the modal tip contributions of
+        # an exactly decoupled plant are round-off (1e-13 m), where relative error is noise.
+        floor = 1e-9 if k in ("max_modal_tip_m", "final_error_m") else 1e-300
+        scale = np.maximum(np.abs(a[fin]), floor)
+        rel[k] = float(np.max(np.abs(a[fin] - b[fin]) / scale)) if fin.any() else 0.0
+
+    # The batch itself: every output sharded over the 4 devices, a quarter each.
+    setup = mc._setup(gains, problem, engine="stream", save_every=1, explode_m=10.0, noise_std=None,
+                      pzt_cross_stiffness=True, unroll=1)
+    items = mc._items(samples.take(slice(0, 8)), jf.LinkParams.paper(), with_nominal=False)
+    out = mc.run_batch(setup, items, tuple(jax.devices()))
+    shardings = []
+    for a in out:
+        sh = a.sharding
+        shardings.append({
+            "named": isinstance(sh, NamedSharding),
+            "n_devices": len(sh.device_set),
+            "shard_rows": sorted(s.data.shape[0] for s in a.addressable_shards),
+            "spec": str(getattr(sh, "spec", None)),
+        })
+    print("RESULT " + json.dumps({"rel": rel, "n_devices": [one.summary["n_devices"], four.summary["n_devices"]],
+                                  "shardings": shardings, "pass": [one.pass_rate, four.pass_rate],
+                                  "wide_rel": wide_rel, "diverged": int(one.per_sample["diverged"].sum())}))
+    """
+)
+
+
+def test_four_devices_give_the_single_device_numbers():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "")
+        + " --xla_force_host_platform_device_count=4 --xla_cpu_enable_concurrency_optimized_scheduler=false"
+    )
+    env["JAX_PLATFORMS"] = "cpu"
+    root = pathlib.Path(__file__).resolve().parent.parent
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT], env=env, cwd=root, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
+    res = json.loads(line[len("RESULT ") :])
+    print(res)
+    assert res["n_devices"] == [1, 4]
+    assert res["diverged"] == 0
+    # Measured: bit-identical in some runs, up to ~2e-10 relative in others (XLA's CPU code
+    # for a 1-device and a 4-device program is not guaranteed to round alike).
+    for name, rel in res["rel"].items():
+        assert rel <= 1e-9, (name, rel)
+    assert res["pass"][0] == res["pass"][1]
+    for sh in res["shardings"]:
+        assert sh["named"] and sh["n_devices"] == 4, sh
+        assert sh["shard_rows"] == [2, 2, 2, 2], sh
+        assert "samples" in sh["spec"], sh
