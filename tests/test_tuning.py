@@ -228,3 +228,43 @@ def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     history = json.loads((out / "history.json").read_text())["history"]
     assert summary["iterations"] == 5 and len(history) == 5
+
+
+def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
+    cfg = _write(tmp_path, "[problem]\nt_final = 0.3\n[tuner]\niterations = 2\n")
+    out = tmp_path / "robust"
+    args = ["tune", "--config", cfg, "--out", str(out), "--quiet", "--robust", "4", "--seed", "3"]
+    assert main([*args, "--holdout", "6", "--risk", "cvar", "--cvar-alpha", "0.5", "--chunk-size", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "held-out plants (seed 4)" in text and "robust-tuned" in text and "nominal-tuned" in text
+    summary = json.loads((out / "summary.json").read_text())
+    # The plain run's keys stay; the robust ones are added.
+    assert {"initial", "tuned", "dt", "t_final", "iterations", "wall_time_s"} <= set(summary)
+    assert summary["robust"]["n_train"] == 4 and summary["robust"]["seed"] == 3
+    assert summary["robust"]["risk"] == "cvar" and summary["robust"]["cvar_alpha"] == 0.5
+    assert summary["robust"]["saturate"] is True
+    hold = summary["holdout"]
+    assert hold["n_samples"] == 6 and hold["seed"] == 4 and hold["saturate"] is True
+    for name in ("paper gains", "nominal-tuned", "robust-tuned"):
+        rate = summary["holdout_pass_rate"][name]
+        assert rate == hold[name]["pass_rate"] and 0.0 <= rate <= 1.0
+        assert hold[name]["n_pass"] == round(rate * 6)
+    # The paper gains ask the PZTs for 10^4 V and more: no held-out plant passes.
+    assert hold["paper gains"]["pass_rate"] == 0.0 and hold["paper gains"]["over_voltage"]["input2"] == 6
+    assert set(summary["nominal_tuned"]) == set(summary["tuned"])
+    assert summary["tuned"]["gains"] != summary["nominal_tuned"]["gains"]
+    for name in ("history.json", "response.png", "cost_history.png", "checkpoint.json", "checkpoint_nominal.json"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_cli_tune_robust_options_are_checked(tmp_path, capsys):
+    out = tmp_path / "x"
+    assert main(["tune", "--out", str(out), "--risk", "cvar"]) == 2
+    assert "only apply with --robust" in capsys.readouterr().err
+    assert main(["tune", "--out", str(out), "--robust", "2", "--cvar-alpha", "0.5"]) == 2
+    assert "--cvar-alpha needs --risk cvar" in capsys.readouterr().err
+    assert main(["tune", "--out", str(out), "--robust", "2", "--risk", "cvar", "--cvar-alpha", "1.5"]) == 2
+    assert "--cvar-alpha must lie in [0, 1)" in capsys.readouterr().err
+    assert main(["tune", "--out", str(out), "--robust", "2", "--holdout-seed", "0"]) == 2
+    assert "--holdout-seed must differ" in capsys.readouterr().err
+    assert not out.exists()

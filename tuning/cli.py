@@ -4,6 +4,14 @@
 channel and writes ``DIR/summary.json``, ``DIR/history.json``, ``DIR/response.png``,
 ``DIR/cost_history.png`` and ``DIR/checkpoint.json``.
 
+``jaxflex tune --robust N [--seed S] [--risk cvar --cvar-alpha A] [--holdout M]`` tunes
+against N training plants drawn from ``tuning.Uncertainty()`` with key ``S`` (saturated
+plants, the memory-lean ``tuning.montecarlo.robust_evaluate`` cost), tunes the nominal
+model with the same settings for comparison, and runs the paper, nominal-tuned and
+robust-tuned gains on M held-out plants drawn with another key (``--holdout-seed``,
+default S + 1). ``summary.json`` then also holds ``robust``, ``nominal_tuned`` and
+``holdout``.
+
 ``jaxflex sweep [--config FILE.toml] --out DIR [--x SPEC] [--y SPEC] [--tuned DIR]
 [--baseline cmaes]`` simulates a grid of two gains and writes heat maps, the raw numbers
 (CSV or NPZ) and ``DIR/comparison.json``: paper gains, grid best and tuned gains, and,
@@ -44,15 +52,76 @@ def _non_negative_int(text: str) -> int:
     return v
 
 
+def _positive_int(text: str) -> int:
+    v = _non_negative_int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _check_robust_args(args: argparse.Namespace) -> None:
+    """Refuse robust-tuning options that make no sense, before any computation."""
+    robust_only = {"--risk": args.risk, "--cvar-alpha": args.cvar_alpha, "--holdout": args.holdout,
+                   "--holdout-seed": args.holdout_seed, "--chunk-size": args.chunk_size}  # fmt: skip
+    if args.robust is None:
+        given = [name for name, v in robust_only.items() if v is not None]
+        if given:
+            raise ValueError(f"{', '.join(given)} only apply with --robust N")
+        return
+    if args.resume:
+        raise ValueError("--resume is not supported with --robust (two runs share the folder)")
+    if args.cvar_alpha is not None:
+        if (args.risk or "mean") != "cvar":
+            raise ValueError("--cvar-alpha needs --risk cvar")
+        if not (0.0 <= args.cvar_alpha < 1.0):
+            raise ValueError(f"--cvar-alpha must lie in [0, 1), got {args.cvar_alpha:g}")
+    if args.holdout_seed is not None and args.holdout_seed == args.seed:
+        raise ValueError(f"--holdout-seed must differ from --seed ({args.seed}): the held-out plants must be new ones")
+
+
+def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int) -> dict:
+    """Pass rates of each gain set on ``n`` plants drawn with ``jax.random.key(seed)``."""
+    import jax
+
+    from .montecarlo import monte_carlo
+    from .sampling import sample
+
+    samples = sample(jax.random.key(seed), n)
+    out = {"n_samples": n, "seed": seed, "saturate": bool(problem.saturate), "t_final": problem.t_final}
+    for name, gains in columns.items():
+        res = monte_carlo(gains, samples, problem, progress=False, batch_size=min(batch_size, n + 1))
+        f = res.summary["failures"]
+        out[name] = {
+            "pass_rate": res.pass_rate,
+            "n_pass": res.summary["n_pass"],
+            "diverged": f["diverged"],
+            "over_voltage": f["voltage"],
+            "not_settled": f["not_settled"],
+            "modal_tip": f["modal_tip"],
+            "peak_voltage_p95_V": [res.summary["stats"][f"peak_voltage_{c}_V"]["p95"] for c in _inputs(problem)],
+            "settle_time_p50_s": res.summary["stats"]["settle_time_s"]["p50"],
+        }
+    return out
+
+
+def _inputs(problem) -> list[str]:
+    return ["motor"] + [f"pzt{i + 1}" for i in range(problem.model.n_inputs - 1)]
+
+
 def _run_tune(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    _check_robust_args(args)
     cfg = load_config(args.config)
     kwargs = tuner_kwargs(cfg)
     if args.iterations is not None:
         kwargs["iterations"] = args.iterations
     if args.optimizer is not None:
         kwargs["optimizer"] = args.optimizer
+    if args.tune_eps:
+        kwargs["tune_eps"] = True
     problem = problem_from_config(cfg)
+    if args.robust is not None:
+        return _run_robust(args, cfg, problem.replace(saturate=True), kwargs, t0)
     init = initial_gains(cfg, problem)
     out = pathlib.Path(args.out)
     if args.resume and not (out / "checkpoint.json").exists():
@@ -106,6 +175,100 @@ def _run_tune(args: argparse.Namespace) -> int:
         "iterations": s["iterations"],
         # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
         "wall_time_s": t_setup + s["wall_time_s"] + (time.perf_counter() - t_after),
+    }
+    jf.io.atomic_write_json(out / "summary.json", summary)
+    print(f"wrote {out}/summary.json, history.json, response.png, cost_history.png ({summary['wall_time_s']:.1f} s)")
+    return 0
+
+
+def _run_robust(args: argparse.Namespace, cfg: dict, problem, kwargs: dict, t0: float) -> int:
+    import jax
+
+    from .montecarlo import build_plants
+    from .sampling import sample
+
+    init = initial_gains(cfg, problem)
+    out = pathlib.Path(args.out)
+    risk = args.risk or "mean"
+    alpha = 0.9 if args.cvar_alpha is None else args.cvar_alpha
+    chunk = args.chunk_size or 8
+    n_holdout = 256 if args.holdout is None else args.holdout
+    holdout_seed = args.seed + 1 if args.holdout_seed is None else args.holdout_seed
+    print(
+        f"jaxflex tune --robust {args.robust}: slew {cfg['problem']['slew_deg']:g} deg, horizon {problem.t_final:g} s, "
+        f"dt {problem.dt:g} s, saturated plants, limits {problem.limits.tolist()} V, risk {risk}"
+        + (f" (alpha {alpha:g})" if risk == "cvar" else "")
+        + f", {kwargs['iterations']} iterations, training seed {args.seed}, held-out seed {holdout_seed}"
+    )
+    train = sample(jax.random.key(args.seed), args.robust)
+    plants = build_plants(train.params, int(cfg["problem"]["n_elements"]), problem.model.n_modes)
+    quiet = args.quiet
+    t_nom = time.perf_counter()
+    nominal = tune(problem, init, checkpoint_path=out / "checkpoint_nominal.json", progress=not quiet, **kwargs)
+    t_rob = time.perf_counter()
+    result = tune(problem, init, plants=plants, risk=risk, cvar_alpha=alpha, chunk_size=chunk,
+                  checkpoint_path=out / "checkpoint.json", progress=not quiet, **kwargs)  # fmt: skip
+    t_after = time.perf_counter()
+    s, sn = result.summary, nominal.summary
+    columns = {"paper gains": result.initial_gains, "nominal-tuned": nominal.gains, "robust-tuned": result.gains}
+    holdout = _holdout(problem, columns, n_holdout, holdout_seed, 1024)
+    table = {"start gains": s["initial"], "nominal-tuned": sn["tuned"], "robust-tuned": s["tuned"]}
+    print("on the nominal plant:")
+    print(format_table(table, problem.limits))
+    names = list(columns)
+    w = max(len(n) for n in names)
+    print(f"on {n_holdout} held-out plants (seed {holdout_seed}):")
+    print(f"  {'':<{w}}  {'pass rate':>9}  {'diverged':>8}  {'over V':>6}  {'not settled':>11}")
+    for name in names:
+        h = holdout[name]
+        print(f"  {name:<{w}}  {h['pass_rate']:>9.1%}  {h['diverged']:>8d}  {sum(h['over_voltage'].values()):>6d}"
+              f"  {h['not_settled']:>11d}")  # fmt: skip
+    print(
+        f"closed-loop simulations: nominal {nominal.n_simulations}, robust {result.n_simulations} "
+        f"(x {args.robust} plants), rejected steps: {nominal.n_rejected} / {result.n_rejected}"
+    )
+    plot_response(problem, columns, out / "response.png")
+    plot_history(result.history, out / "cost_history.png", problem.limits)
+    jf.io.atomic_write_json(
+        out / "history.json",
+        {
+            "parameters": result.space.names(),
+            "lower_bounds": result.space.lo.tolist(),
+            "upper_bounds": result.space.hi.tolist(),
+            "n_simulations": result.n_simulations,
+            "n_rejected": result.n_rejected,
+            "compilations": result.compilations,
+            "stopped": result.stopped,
+            "tuned_feasible": s["tuned"]["feasible"],
+            "history": result.history,
+            "nominal_history": nominal.history,
+        },
+    )
+    summary = {
+        "initial": {k: s["initial"][k] for k in SUMMARY_KEYS},
+        "tuned": {k: s["tuned"][k] for k in SUMMARY_KEYS},
+        "dt": problem.dt,
+        "t_final": problem.t_final,
+        "switching": problem.switching,
+        "u_limit_V": problem.limits.tolist(),
+        "iterations": s["iterations"],
+        "nominal_tuned": {k: sn["tuned"][k] for k in SUMMARY_KEYS},
+        "robust": {
+            "n_train": args.robust,
+            "seed": args.seed,
+            "risk": risk,
+            "cvar_alpha": alpha if risk == "cvar" else None,
+            "chunk_size": chunk,
+            "saturate": True,
+            "tune_eps": bool(kwargs.get("tune_eps", False)),
+            "n_simulations": result.n_simulations,
+            "final_training_cost": result.history[-1]["cost"] if result.history else None,
+            "tune_wall_time_s": t_after - t_rob,
+            "nominal_tune_wall_time_s": t_rob - t_nom,
+        },
+        "holdout": holdout,
+        "holdout_pass_rate": {name: holdout[name]["pass_rate"] for name in names},
+        "wall_time_s": time.perf_counter() - t0,
     }
     jf.io.atomic_write_json(out / "summary.json", summary)
     print(f"wrote {out}/summary.json, history.json, response.png, cost_history.png ({summary['wall_time_s']:.1f} s)")
@@ -276,7 +439,21 @@ def register(subparsers) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
     p.add_argument("--iterations", type=_non_negative_int, help="override tuner.iterations")
     p.add_argument("--optimizer", choices=("adam", "lbfgs"), help="override tuner.optimizer")
+    p.add_argument("--tune-eps", action="store_true", help="also tune each channel's switching rate k/eps")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    r = p.add_argument_group("robust tuning")
+    r.add_argument(
+        "--robust",
+        type=_positive_int,
+        metavar="N",
+        help="tune on N plants drawn from tuning.Uncertainty() (saturated); compare on held-out plants",
+    )
+    r.add_argument("--seed", type=int, default=0, help="PRNG seed of the training plants (default 0)")
+    r.add_argument("--risk", choices=("mean", "cvar"), help="risk over the training plants (default mean)")
+    r.add_argument("--cvar-alpha", type=float, help="CVaR level in [0, 1) with --risk cvar (default 0.9)")
+    r.add_argument("--holdout", type=_positive_int, help="held-out plants for the comparison (default 256)")
+    r.add_argument("--holdout-seed", type=int, help="PRNG seed of the held-out plants (default seed + 1)")
+    r.add_argument("--chunk-size", type=_positive_int, help="plants per checkpointed chunk (default 8)")
     p.set_defaults(func=_run_tune)
 
     s = subparsers.add_parser("sweep", help="simulate a grid of two gains; heat maps, feasible region, baseline")

@@ -10,9 +10,12 @@ cost) is checkpointed to JSON every ``checkpoint_every`` iterations and on Ctrl-
 with ``resume=True`` continues from that file, optimiser state included.
 
 For robust tuning pass ``plants``: a ``jf.Model`` with a leading batch axis (for example
-``jax.vmap(jf.build_model)(params_batch)``). The cost is then the risk measure
+``tuning.build_plants(tuning.sample(key, n).params)``). The cost is then the risk measure
 (``"mean"`` or ``"cvar"`` at level ``cvar_alpha``) of the per-plant costs, each plant
-simulated with the controller designed on the nominal model.
+simulated with the controller designed on the nominal model. The batch goes through
+``tuning.montecarlo.robust_evaluate``: plants in ``lax.map`` chunks of ``chunk_size``, each
+chunk's closed loop under ``jax.checkpoint``, so the reverse pass holds one chunk's
+trajectories at a time rather than every plant's.
 """
 
 from __future__ import annotations
@@ -33,7 +36,8 @@ import optax
 
 import jaxflex as jf
 
-from .cost import RISKS, evaluate, evaluate_batch_plants
+from .cost import RISKS, evaluate
+from .montecarlo import robust_evaluate
 from .problem import TuningProblem
 from .space import GainSpace, gain_space
 
@@ -219,6 +223,7 @@ def tune(
     plants: jf.Model | None = None,
     risk: str = "mean",
     cvar_alpha: float = 0.9,
+    chunk_size: int = 8,
     checkpoint_path: str | pathlib.Path | None = None,
     checkpoint_every: int = 10,
     resume: bool = False,
@@ -242,6 +247,8 @@ def tune(
         k_span: each k may move by this factor from its initial value.
         plants: optional batch of plants (``jf.Model`` with a leading axis) for robust tuning.
         risk: ``"mean"`` or ``"cvar"`` over ``plants``; ``cvar_alpha`` its level in [0, 1).
+        chunk_size: plants per checkpointed chunk of the robust cost (memory ~ chunk_size
+            trajectories in the reverse pass; the result does not depend on it).
         checkpoint_path: JSON file for the best point and the optimiser state (None: none).
         checkpoint_every: write the checkpoint every this many iterations (and on Ctrl-C).
         resume: continue from ``checkpoint_path`` (it must exist and match these settings).
@@ -271,6 +278,10 @@ def tune(
         raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
     if not (0.0 <= cvar_alpha < 1.0):
         raise ValueError(f"cvar_alpha must lie in [0, 1), got {cvar_alpha!r}")
+    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    if plants is not None and evaluate_fn is not None:
+        raise ValueError("evaluate_fn cannot be combined with plants")
     if not isinstance(checkpoint_every, (int, np.integer)) or checkpoint_every < 1:
         raise ValueError(f"tuner.checkpoint_every must be a positive integer, got {checkpoint_every!r}")
     if resume and checkpoint_path is None:
@@ -298,9 +309,7 @@ def tune(
         if plants_ is None:
             out = evaluate_one(problem, gains, None)
         else:
-            out = evaluate_batch_plants(problem, gains, plants_, risk, cvar_alpha)
-            if evaluate_fn is not None:
-                raise ValueError("evaluate_fn cannot be combined with plants")
+            out = robust_evaluate(problem, gains, plants_, risk, cvar_alpha, chunk_size=int(chunk_size))
         aux = {k: out[k] for k in ("cost", "terms", "peak_voltage_V", "settle_time_s", "soft_settle_s")}
         aux.update(max_modal_tip_m=out["max_modal_tip_m"], feasible=out["feasible"])
         aux["gains"] = {"lam": gains.lam, "k": gains.k, "eps": gains.eps}
