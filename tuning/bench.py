@@ -94,11 +94,11 @@ class Sizes:
     t_final: float = 2.0
     dt: float = 1e-4
     batch_sizes: tuple[int, ...] = (512, 4096)
-    batch_t_final: float = 0.5
+    batch_t_final: float = 0.25
     grad_t_final: float | None = None
     mc_samples: int = 4096
     mc_t_final: float | None = None
-    mc_repeats: int = 2
+    mc_repeats: int = 1
     tune_iterations: int | None = None
     tune_t_final: float | None = None
     repeats: int = 7
