@@ -245,12 +245,12 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
     assert summary["robust"]["saturate"] is True
     hold = summary["holdout"]
     assert hold["n_samples"] == 6 and hold["seed"] == 4 and hold["saturate"] is True
-    for name in ("paper gains", "nominal-tuned", "robust-tuned"):
+    for name in ("start gains", "nominal-tuned", "robust-tuned"):
         rate = summary["holdout_pass_rate"][name]
         assert rate == hold[name]["pass_rate"] and 0.0 <= rate <= 1.0
         assert hold[name]["n_pass"] == round(rate * 6)
     # The paper gains ask the PZTs for 10^4 V and more: no held-out plant passes.
-    assert hold["paper gains"]["pass_rate"] == 0.0 and hold["paper gains"]["over_voltage"]["input2"] == 6
+    assert hold["start gains"]["pass_rate"] == 0.0 and hold["start gains"]["over_voltage"]["input2"] == 6
     assert set(summary["nominal_tuned"]) == set(summary["tuned"])
     assert summary["tuned"]["gains"] != summary["nominal_tuned"]["gains"]
     for name in ("history.json", "response.png", "cost_history.png", "checkpoint.json", "checkpoint_nominal.json"):

@@ -4,11 +4,11 @@
 channel and writes ``DIR/summary.json``, ``DIR/history.json``, ``DIR/response.png``,
 ``DIR/cost_history.png`` and ``DIR/checkpoint.json``.
 
-``jaxflex tune --robust N [--seed S] [--risk cvar --cvar-alpha A] [--holdout M]`` tunes
-against N training plants drawn from ``tuning.Uncertainty()`` with key ``S`` (saturated
-plants, the memory-lean ``tuning.montecarlo.robust_evaluate`` cost), tunes the nominal
-model with the same settings for comparison, and runs the paper, nominal-tuned and
-robust-tuned gains on M held-out plants drawn with another key (``--holdout-seed``,
+``jaxflex tune --robust N [--seed S] [--risk cvar --cvar-alpha A] [--holdout M]`` first
+runs the nominal job, then tunes from its gains against N training plants drawn from
+``tuning.Uncertainty()`` with key ``S`` (saturated plants, the memory-lean
+``tuning.montecarlo.robust_evaluate`` cost), and runs the start, nominal-tuned and
+robust-tuned gains on M saturated held-out plants drawn with another key (``--holdout-seed``,
 default S + 1). ``summary.json`` then also holds ``robust``, ``nominal_tuned`` and
 ``holdout``.
 
@@ -121,7 +121,7 @@ def _run_tune(args: argparse.Namespace) -> int:
         kwargs["tune_eps"] = True
     problem = problem_from_config(cfg)
     if args.robust is not None:
-        return _run_robust(args, cfg, problem.replace(saturate=True), kwargs, t0)
+        return _run_robust(args, cfg, problem, kwargs, t0)
     init = initial_gains(cfg, problem)
     out = pathlib.Path(args.out)
     if args.resume and not (out / "checkpoint.json").exists():
@@ -181,13 +181,15 @@ def _run_tune(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_robust(args: argparse.Namespace, cfg: dict, problem, kwargs: dict, t0: float) -> int:
+def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: dict, t0: float) -> int:
+    """Nominal tuning (as the plain job), then robust tuning from its gains on saturated plants."""
     import jax
 
     from .montecarlo import build_plants
     from .sampling import sample
 
-    init = initial_gains(cfg, problem)
+    problem = nominal_problem.replace(saturate=True)
+    init = initial_gains(cfg, nominal_problem)
     out = pathlib.Path(args.out)
     risk = args.risk or "mean"
     alpha = 0.9 if args.cvar_alpha is None else args.cvar_alpha
@@ -204,16 +206,19 @@ def _run_robust(args: argparse.Namespace, cfg: dict, problem, kwargs: dict, t0: 
     plants = build_plants(train.params, int(cfg["problem"]["n_elements"]), problem.model.n_modes)
     quiet = args.quiet
     t_nom = time.perf_counter()
-    nominal = tune(problem, init, checkpoint_path=out / "checkpoint_nominal.json", progress=not quiet, **kwargs)
+    # The nominal job as `jaxflex tune` runs it (saturation as configured: where the commanded
+    # voltages stay within the limits it never acts), then the robust job from its gains.
+    nominal = tune(nominal_problem, init, checkpoint_path=out / "checkpoint_nominal.json", progress=not quiet,
+                   **kwargs)  # fmt: skip
     t_rob = time.perf_counter()
-    result = tune(problem, init, plants=plants, risk=risk, cvar_alpha=alpha, chunk_size=chunk,
+    result = tune(problem, nominal.gains, plants=plants, risk=risk, cvar_alpha=alpha, chunk_size=chunk,
                   checkpoint_path=out / "checkpoint.json", progress=not quiet, **kwargs)  # fmt: skip
     t_after = time.perf_counter()
     s, sn = result.summary, nominal.summary
-    columns = {"paper gains": result.initial_gains, "nominal-tuned": nominal.gains, "robust-tuned": result.gains}
+    columns = {"start gains": nominal.initial_gains, "nominal-tuned": nominal.gains, "robust-tuned": result.gains}
     holdout = _holdout(problem, columns, n_holdout, holdout_seed, 1024)
-    table = {"start gains": s["initial"], "nominal-tuned": sn["tuned"], "robust-tuned": s["tuned"]}
-    print("on the nominal plant:")
+    table = {"start gains": sn["initial"], "nominal-tuned": sn["tuned"], "robust-tuned": s["tuned"]}
+    print("on the nominal plant (saturated for the robust-tuned column):")
     print(format_table(table, problem.limits))
     names = list(columns)
     w = max(len(n) for n in names)
@@ -245,7 +250,7 @@ def _run_robust(args: argparse.Namespace, cfg: dict, problem, kwargs: dict, t0: 
         },
     )
     summary = {
-        "initial": {k: s["initial"][k] for k in SUMMARY_KEYS},
+        "initial": {k: sn["initial"][k] for k in SUMMARY_KEYS},
         "tuned": {k: s["tuned"][k] for k in SUMMARY_KEYS},
         "dt": problem.dt,
         "t_final": problem.t_final,
@@ -260,6 +265,9 @@ def _run_robust(args: argparse.Namespace, cfg: dict, problem, kwargs: dict, t0: 
             "cvar_alpha": alpha if risk == "cvar" else None,
             "chunk_size": chunk,
             "saturate": True,
+            "start": "nominal-tuned",
+            "nominal_saturate": bool(nominal_problem.saturate),
+            "stopped": result.stopped,
             "tune_eps": bool(kwargs.get("tune_eps", False)),
             "n_simulations": result.n_simulations,
             "final_training_cost": result.history[-1]["cost"] if result.history else None,
