@@ -155,6 +155,15 @@ def evaluate_batch_plants(
     worst case over the batch, and ``feasible`` (all plants feasible).
     """
     per_plant = jax.vmap(lambda p: evaluate(problem, gains, p))(plants)
+    return aggregate_plants(per_plant, risk, cvar_alpha)
+
+
+def aggregate_plants(per_plant: dict[str, Any], risk: str = "mean", cvar_alpha: float = 0.9) -> dict[str, Any]:
+    """Combine per-plant ``evaluate`` results (leading plant axis) into one batch result.
+
+    ``cost`` is the risk measure of the plants' costs (``aggregate``), ``plant_costs`` keeps
+    them, ``terms`` are means, and the metrics are worst cases over the batch.
+    """
     out = dict(per_plant)
     out["plant_costs"] = per_plant["cost"]
     out["cost"] = aggregate(per_plant["cost"], risk, cvar_alpha)

@@ -51,7 +51,7 @@ from jax.sharding import PartitionSpec as P
 
 import jaxflex as jf
 
-from .cost import RISKS, aggregate, evaluate
+from .cost import RISKS, aggregate_plants, evaluate
 from .problem import TuningProblem, default_problem
 from .sampling import Samples, Uncertainty
 
@@ -713,17 +713,7 @@ def robust_evaluate(
         run_chunk = jax.checkpoint(run_chunk)
     per = jax.lax.map(lambda pc: run_chunk(gains, pc), grouped)
     per = jax.tree_util.tree_map(lambda a: a.reshape(n_chunks * chunk, *a.shape[2:])[:n], per)
-    out = dict(per)
-    out["plant_costs"] = per["cost"]
-    out["cost"] = aggregate(per["cost"], risk, cvar_alpha)
-    out["terms"] = {k: jnp.mean(v) for k, v in per["terms"].items()}
-    out["peak_voltage_V"] = jnp.max(per["peak_voltage_V"], axis=0)
-    out["settle_time_s"] = jnp.max(per["settle_time_s"])
-    out["soft_settle_s"] = jnp.max(per["soft_settle_s"])
-    out["max_modal_tip_m"] = jnp.max(per["max_modal_tip_m"], axis=0)
-    out["final_error"] = jnp.max(jnp.abs(per["final_error"]), axis=0)
-    out["feasible"] = jnp.all(per["feasible"])
-    return out
+    return aggregate_plants(per, risk, cvar_alpha)
 
 
 def robust_cost(
