@@ -42,6 +42,21 @@ from .tuner import gains_from_dict, summarize, tune
 SUMMARY_KEYS = ("gains", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error", "cost")
 
 
+def _history_record(result, s: dict) -> dict:
+    """What history.json holds for any tuning run: the search space, the counts and every iteration."""
+    return {
+        "parameters": result.space.names(),
+        "lower_bounds": result.space.lo.tolist(),
+        "upper_bounds": result.space.hi.tolist(),
+        "n_simulations": result.n_simulations,
+        "n_rejected": result.n_rejected,
+        "compilations": result.compilations,
+        "stopped": result.stopped,
+        "tuned_feasible": s["tuned"]["feasible"],
+        "history": result.history,
+    }
+
+
 def _non_negative_int(text: str) -> int:
     try:
         v = int(text)
@@ -152,17 +167,9 @@ def _run_tune(args: argparse.Namespace) -> int:
     jf.io.atomic_write_json(
         out / "history.json",
         {
-            "parameters": result.space.names(),
-            "lower_bounds": result.space.lo.tolist(),
-            "upper_bounds": result.space.hi.tolist(),
-            "n_simulations": result.n_simulations,
-            "n_rejected": result.n_rejected,
-            "compilations": result.compilations,
-            "stopped": result.stopped,
-            "tuned_feasible": s["tuned"]["feasible"],
+            **_history_record(result, s),
             "tuned_max_rate_times_dt": float(np.max(rates) * problem.dt),
             "tuned_max_stable_dt_s": jf.max_stable_dt(problem.model, problem.decoupling, tuned, problem.switching),
-            "history": result.history,
         },
     )
     summary = {
@@ -234,21 +241,7 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     )
     plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
-    jf.io.atomic_write_json(
-        out / "history.json",
-        {
-            "parameters": result.space.names(),
-            "lower_bounds": result.space.lo.tolist(),
-            "upper_bounds": result.space.hi.tolist(),
-            "n_simulations": result.n_simulations,
-            "n_rejected": result.n_rejected,
-            "compilations": result.compilations,
-            "stopped": result.stopped,
-            "tuned_feasible": s["tuned"]["feasible"],
-            "history": result.history,
-            "nominal_history": nominal.history,
-        },
-    )
+    jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})
     summary = {
         "initial": {k: sn["initial"][k] for k in SUMMARY_KEYS},
         "tuned": {k: s["tuned"][k] for k in SUMMARY_KEYS},
