@@ -111,9 +111,12 @@ def _make_optimizer(name: str, learning_rate: float, lr_decay: float) -> optax.G
         # Gradients are clipped to unit norm first: far outside the voltage limits the penalty's
         # gradient is 10^2-10^3 times the settle term's, and Adam's momentum would otherwise
         # carry that memory well past the limit once the penalty switches off. b2 = 0.9 lets
-        # the step normalisation follow the gradient's magnitude as it falls.
+        # the step normalisation follow the gradient's magnitude as it falls. b1 = 0.5 (less
+        # momentum than Adam's usual 0.9): with 0.9 the first approach overshoots the voltage
+        # boundary and spends ~35 iterations coming back (default job: 70 simulations to the
+        # grid's best cost with b1 = 0.9, 44 with 0.7, 39 with 0.5; same final gains).
         schedule = optax.exponential_decay(learning_rate, 1, lr_decay, end_value=learning_rate * 1e-3)
-        return optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule, b2=0.9))
+        return optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule, b1=0.5, b2=0.9))
     if name == "lbfgs":
         return optax.lbfgs()
     raise ValueError(f"tuner.optimizer must be one of {OPTIMIZERS}, got {name!r}")
