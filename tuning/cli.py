@@ -42,6 +42,19 @@ from .tuner import gains_from_dict, summarize, tune
 SUMMARY_KEYS = ("gains", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error", "cost")
 
 
+def _summary_header(problem, initial: dict, tuned: dict, iterations: int) -> dict:
+    """The summary.json keys every tuning run writes: both gain sets and the problem's settings."""
+    return {
+        "initial": {k: initial[k] for k in SUMMARY_KEYS},
+        "tuned": {k: tuned[k] for k in SUMMARY_KEYS},
+        "dt": problem.dt,
+        "t_final": problem.t_final,
+        "switching": problem.switching,
+        "u_limit_V": problem.limits.tolist(),
+        "iterations": iterations,
+    }
+
+
 def _history_record(result, s: dict) -> dict:
     """What history.json holds for any tuning run: the search space, the counts and every iteration."""
     return {
@@ -173,13 +186,7 @@ def _run_tune(args: argparse.Namespace) -> int:
         },
     )
     summary = {
-        "initial": {k: s["initial"][k] for k in SUMMARY_KEYS},
-        "tuned": {k: s["tuned"][k] for k in SUMMARY_KEYS},
-        "dt": problem.dt,
-        "t_final": problem.t_final,
-        "switching": problem.switching,
-        "u_limit_V": problem.limits.tolist(),
-        "iterations": s["iterations"],
+        **_summary_header(problem, s["initial"], s["tuned"], s["iterations"]),
         # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
         "wall_time_s": t_setup + s["wall_time_s"] + (time.perf_counter() - t_after),
     }
@@ -243,13 +250,7 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     plot_history(result.history, out / "cost_history.png", problem.limits)
     jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})
     summary = {
-        "initial": {k: sn["initial"][k] for k in SUMMARY_KEYS},
-        "tuned": {k: s["tuned"][k] for k in SUMMARY_KEYS},
-        "dt": problem.dt,
-        "t_final": problem.t_final,
-        "switching": problem.switching,
-        "u_limit_V": problem.limits.tolist(),
-        "iterations": s["iterations"],
+        **_summary_header(problem, sn["initial"], s["tuned"], s["iterations"]),
         "nominal_tuned": {k: sn["tuned"][k] for k in SUMMARY_KEYS},
         "robust": {
             "n_train": args.robust,
