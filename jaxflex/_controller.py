@@ -100,5 +100,8 @@ def control_law(
 ) -> tuple[jax.Array, jax.Array]:
     """Decoupled-channel command v = -lambda e' - k sigma(s/eps) + y_ref''; returns (v, s)."""
     s = sliding_surface(gains, e, e_dot)
-    v = -gains.lam * e_dot - gains.k * switch(switching, s / gains.eps) + y_ref_ddot
+    # s * (1/eps), not s / eps: under vmap XLA may or may not turn a division by a
+    # broadcast operand into a product with its reciprocal, depending on the program, so
+    # the explicit product keeps every batch layout and device count to the same bits.
+    v = -gains.lam * e_dot - gains.k * switch(switching, s * (1.0 / gains.eps)) + y_ref_ddot
     return v, s

@@ -54,12 +54,17 @@ def element_stiffness(ei: jax.Array, l: jax.Array) -> jax.Array:
 
 def hermite(xi: jax.Array, l: jax.Array, derivative: int) -> jax.Array:
     """Hermite shape functions (or their r-derivatives) at local xi in [0, 1]; shape (..., 4)."""
+    # Divisions by l are written as products with 1/l: XLA may or may not rewrite
+    # x / broadcast(l) into x * broadcast(1/l) depending on the surrounding program (it
+    # differs between a 1-device and a sharded one), which would change the last bit.
+    inv_l = 1.0 / l
     if derivative == 0:
         n = [1 - 3 * xi**2 + 2 * xi**3, l * (xi - 2 * xi**2 + xi**3), 3 * xi**2 - 2 * xi**3, l * (xi**3 - xi**2)]
     elif derivative == 1:
-        n = [(6 * xi**2 - 6 * xi) / l, 1 - 4 * xi + 3 * xi**2, (6 * xi - 6 * xi**2) / l, 3 * xi**2 - 2 * xi]
+        n = [(6 * xi**2 - 6 * xi) * inv_l, 1 - 4 * xi + 3 * xi**2, (6 * xi - 6 * xi**2) * inv_l, 3 * xi**2 - 2 * xi]
     elif derivative == 2:
-        n = [(12 * xi - 6) / l**2, (6 * xi - 4) / l, (6 - 12 * xi) / l**2, (6 * xi - 2) / l]
+        inv_l2 = inv_l * inv_l
+        n = [(12 * xi - 6) * inv_l2, (6 * xi - 4) * inv_l, (6 - 12 * xi) * inv_l2, (6 * xi - 2) * inv_l]
     else:
         raise ValueError(f"derivative must be 0, 1 or 2, got {derivative}")
     return jnp.stack(n, axis=-1)
@@ -120,8 +125,9 @@ def evaluate(nodal: jax.Array, length: jax.Array, r: jax.Array, derivative: int 
     n_elements = nodal.shape[0] // 2 - 1
     l = length / n_elements
     r = jnp.asarray(r, dtype=nodal.dtype)
-    element = jnp.clip(jnp.floor(r / l), 0, n_elements - 1).astype(jnp.int32)
-    xi = r / l - element
+    r_l = r * (1.0 / l)  # a product, not a division: see hermite
+    element = jnp.clip(jnp.floor(r_l), 0, n_elements - 1).astype(jnp.int32)
+    xi = r_l - element
     n = hermite(xi, l, derivative)  # (..., 4)
     return jnp.einsum("...k,...km->...m", n, element_dofs(nodal, element))
 
@@ -135,7 +141,7 @@ def _element_points(n_elements, l, lo, hi, x_rule):
     width = hi_e - lo_e  # 0 for elements outside [lo, hi]
     x_rule = jnp.asarray(x_rule, dtype=width.dtype)
     r = lo_e[:, None] + width[:, None] * x_rule[None, :]
-    xi = (r - a[:, None]) / l
+    xi = (r - a[:, None]) * (1.0 / l)  # a product, not a division: see hermite
     return e, xi, width
 
 

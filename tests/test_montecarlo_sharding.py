@@ -32,23 +32,25 @@ SCRIPT = textwrap.dedent(
     samples = sample(jax.random.key(11), 15, Uncertainty(relative={"J_m": 0.1}, patch_shift_m=0.0))
     one = mc.monte_carlo(gains, samples, problem, devices=1, batch_size=4, progress=False)
     four = mc.monte_carlo(gains, samples, problem, devices=4, batch_size=4, progress=False)
-    # The default spreads too: there unstable samples amplify round-off, so report it only.
+    # The default spreads too: their unstable samples amplify any round-off difference.
     wide = sample(jax.random.key(11), 15)
-    w1 = mc.monte_carlo(gains, wide, problem, devices=1, batch_size=4, progress=False).per_sample
-    w4 = mc.monte_carlo(gains, wide, problem, devices=4, batch_size=4, progress=False).per_sample
-    ok = ~w1["diverged"]
-    wide_rel = float(np.max(np.abs(w1["peak_voltage_V"][ok] - w4["peak_voltage_V"][ok]) / w1["peak_voltage_V"][ok]))
-    rel = {}
-    for k, a in one.per_sample.items():
-        a, b = np.asarray(a, float), np.asarray(four.per_sample[k], float)
-        assert np.array_equal(np.isnan(a), np.isnan(b)), k
-        fin = np.isfinite(a)
-        assert np.array_equal(a[~fin], b[~fin], equal_nan=True), k
-        # Lengths are compared relative to at least 1 nm: the modal tip contributions of
-        # an exactly decoupled plant are round-off (1e-13 m), where relative error is noise.
-        floor = 1e-9 if k in ("max_modal_tip_m", "final_error_m") else 1e-300
-        scale = np.maximum(np.abs(a[fin]), floor)
-        rel[k] = float(np.max(np.abs(a[fin] - b[fin]) / scale)) if fin.any() else 0.0
+    w1 = mc.monte_carlo(gains, wide, problem, devices=1, batch_size=4, progress=False)
+    w4 = mc.monte_carlo(gains, wide, problem, devices=4, batch_size=4, progress=False)
+
+    def compare(x, y):
+        rel, identical = {}, True
+        for k, a in x.per_sample.items():
+            a, b = np.asarray(a, float), np.asarray(y.per_sample[k], float)
+            assert np.array_equal(np.isnan(a), np.isnan(b)), k
+            identical &= bool(np.array_equal(a, b, equal_nan=True))
+            fin = np.isfinite(a)
+            assert np.array_equal(a[~fin], b[~fin], equal_nan=True), k
+            scale = np.maximum(np.abs(a[fin]), 1e-300)
+            rel[k] = float(np.max(np.abs(a[fin] - b[fin]) / scale)) if fin.any() else 0.0
+        return rel, identical
+
+    rel, identical = compare(one, four)
+    wide_rel, wide_identical = compare(w1, w4)
 
     # The batch itself: every output sharded over the 4 devices, a quarter each.
     setup = mc._setup(gains, problem, engine="stream", save_every=1, explode_m=10.0, noise_std=None,
@@ -66,7 +68,9 @@ SCRIPT = textwrap.dedent(
         })
     print("RESULT " + json.dumps({"rel": rel, "n_devices": [one.summary["n_devices"], four.summary["n_devices"]],
                                   "shardings": shardings, "pass": [one.pass_rate, four.pass_rate],
-                                  "wide_rel": wide_rel, "diverged": int(one.per_sample["diverged"].sum())}))
+                                  "wide_rel": wide_rel, "identical": [identical, wide_identical],
+                                  "diverged": int(one.per_sample["diverged"].sum()),
+                                  "wide_diverged": int(w1.per_sample["diverged"].sum())}))
     """
 )
 
@@ -88,10 +92,10 @@ def test_four_devices_give_the_single_device_numbers():
     print(res)
     assert res["n_devices"] == [1, 4]
     assert res["diverged"] == 0
-    # Measured: bit-identical in some runs, up to ~2e-10 relative in others (XLA's CPU code
-    # for a 1-device and a 4-device program is not guaranteed to round alike).
-    for name, rel in res["rel"].items():
-        assert rel <= 1e-9, (name, rel)
+    # Measured: bit-identical (res["identical"]), the narrow and the default spreads alike.
+    # The bound is the acceptance's 1e-12 relative, on every metric of every sample.
+    for name, rel in [*res["rel"].items(), *res["wide_rel"].items()]:
+        assert rel <= 1e-12, (name, rel)
     assert res["pass"][0] == res["pass"][1]
     for sh in res["shardings"]:
         assert sh["named"] and sh["n_devices"] == 4, sh
