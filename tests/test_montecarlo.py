@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import jaxflex as jf
+import tuning
 from jaxflex.cli import main
 from tuning.cost import evaluate_batch_plants
 from tuning.montecarlo import Spec, build_plants, monte_carlo, robust_cost, robust_evaluate
@@ -82,7 +83,8 @@ def test_forced_divergence_is_a_reported_failure(problem):
     assert 0 < res.per_sample["diverged_step"][3] < problem.n_steps
     assert np.all(np.isnan(res.per_sample["peak_voltage_V"][3]))
     for name, st in res.summary["stats"].items():
-        assert st["n"] == N - 1, name
+        # The input-gain error is a property of the plant: the diverged one has it too.
+        assert st["n"] == (N if name == "input_gain_error" else N - 1), name
         assert all(np.isfinite(st[k]) for k in ("mean", "p5", "p50", "p95", "worst")), name
     # The others settle with these wide voltage limits and pass.
     assert res.summary["n_pass"] == N - 1 and res.pass_rate == pytest.approx((N - 1) / N)
@@ -173,7 +175,11 @@ def test_cli_writes_every_output(tmp_path, capsys):
     )
     args = ["montecarlo", "--samples", "7", "--seed", "3", "--out", str(out), "--t-final", "1.5", "--dt", "1e-3"]
     args += ["--batch-size", "8", "--gains", str(gains_file), "--scale", "0.3", "--no-progress", "--host-devices", "1"]
-    assert main(args) == 0
+    assert main([*args, "--screen", "3"]) == 0
+    screen = json.loads((out / "screen.json").read_text())
+    assert [r["source"] for r in screen["rows"]] == [*tuning.DEFAULT_RELATIVE, "patch_shift_m"]
+    assert screen["n"] == 3 and screen["rows"][0]["spread"] == pytest.approx(0.3 * tuning.DEFAULT_RELATIVE["E"])
+    assert (out / "screen.png").stat().st_size > 10_000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_samples"] == 7 and summary["seed"] == 3
     assert set(summary["stats"]["peak_voltage_pzt1_V"]) == {"n", "mean", "p5", "p50", "p95", "worst"}
@@ -183,9 +189,11 @@ def test_cli_writes_every_output(tmp_path, capsys):
         assert z["deviation_d31"].shape == (7, 2)
     lines = (out / "samples.csv").read_text().splitlines()
     assert len(lines) == 8 and lines[0].startswith("index,passed,diverged")
+    assert "input_gain_error" in lines[0].split(",")
     for name in ("histograms.png", "scatter.png"):
         assert (out / name).stat().st_size > 10_000
-    assert "pass rate" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "pass rate" in text and "one source of uncertainty at a time, 3 samples each" in text
     # Same seed, same numbers.
     args[args.index("--out") + 1] = str(tmp_path / "again")
     assert main(args) == 0
@@ -200,3 +208,48 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert "holds no gains" in capsys.readouterr().err
     assert main(["montecarlo", "--samples", "4", "--out", str(tmp_path), "--dt", "-1"]) == 2
     assert "--dt" in capsys.readouterr().err
+
+
+def _motor_part(problem):
+    """C A B_motor G: the share of each decoupled channel that the motor carries."""
+    m, dec = problem.model, problem.decoupling
+    b = np.asarray(m.B).copy()
+    b[:, 1:] = 0.0
+    return np.asarray(m.C) @ np.asarray(m.A) @ b @ np.asarray(dec.G)
+
+
+def test_input_gain_error_is_the_decoupling_mismatch(problem):
+    # The motor column of B is proportional to k_m, so on a plant with k_m (1 + d) the
+    # decoupled input gain is I + d * C A B_motor G exactly.
+    s = sample(jax.random.key(5), N, Uncertainty(relative={"k_m": 0.05}, patch_shift_m=0.0))
+    res = monte_carlo(GAINS, s, problem, progress=False, batch_size=BATCH)
+    expected = np.abs(np.asarray(s.deviation["k_m"])) * np.max(np.abs(_motor_part(problem)))
+    np.testing.assert_allclose(res.per_sample["input_gain_error"], expected, rtol=1e-6)
+    assert res.nominal["input_gain_error"] < 1e-8
+    # The motor and the PZTs cancel each other ~100-fold in the joint channel: a 1 % motor
+    # constant error is already a >100 % error of a channel gain.
+    assert np.max(np.abs(_motor_part(problem))) > 100
+    st = res.summary["stats"]["input_gain_error"]
+    assert st["n"] == N and st["worst"] == pytest.approx(expected.max(), rel=1e-6)
+    # |d| is V-shaped in d, so its rank correlation with d is weak; with |d| it is perfect.
+    assert res.summary["stats"]["input_gain_error"]["p5"] < res.summary["stats"]["input_gain_error"]["p95"]
+
+
+def test_screen_varies_one_source_at_a_time(problem):
+    unc = Uncertainty(relative={"xi": 0.5, "k_m": 0.05}, patch_shift_m=1e-3)
+    table = tuning.screen(GAINS, jax.random.key(2), N, problem, unc, progress=False, batch_size=BATCH)
+    assert [r["source"] for r in table["rows"]] == ["xi", "k_m", "patch_shift_m"]
+    rows = {r["source"]: r for r in table["rows"]}
+    assert rows["xi"]["spread"] == 0.5 and rows["patch_shift_m"]["spread"] == 1e-3
+    # Damping does not enter B: the decoupled input gain stays exact; k_m does.
+    assert rows["xi"]["input_gain_error_worst"] < 1e-8
+    assert rows["k_m"]["input_gain_error_worst"] > 0.5
+    # The "all" row is the full study with the same key.
+    full = monte_carlo(GAINS, sample(jax.random.key(2), N, unc), problem, progress=False, batch_size=BATCH)
+    assert table["all"]["pass_rate"] == full.pass_rate
+    assert table["all"]["diverged"] == full.summary["failures"]["diverged"]
+    one = monte_carlo(GAINS, sample(jax.random.key(2), N, Uncertainty(relative={"k_m": 0.05}, patch_shift_m=0.0)),
+                      problem, progress=False, batch_size=BATCH)  # fmt: skip
+    assert rows["k_m"]["pass_rate"] == one.pass_rate
+    with pytest.raises(ValueError, match="varies no parameter"):
+        tuning.screen(GAINS, jax.random.key(2), N, problem, Uncertainty.none(), progress=False)

@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 import jaxflex as jf
-from tuning.sampling import DEFAULT_RELATIVE, Uncertainty, sample
+from tuning.sampling import (
+    DEFAULT_PATCH_SHIFT_M,
+    DEFAULT_RELATIVE,
+    STRUCTURAL_FIELDS,
+    Uncertainty,
+    parse_spread,
+    sample,
+)
 
 
 def test_same_key_same_samples_and_prefix_property():
@@ -82,3 +89,35 @@ def test_non_physical_samples_are_refused_before_simulation():
         sample(jax.random.key(0), 200, unc, nominal)
     with pytest.raises(ValueError, match="positive integer"):
         sample(jax.random.key(0), 0)
+
+
+def test_presets_scale_and_override():
+    assert Uncertainty.preset() == Uncertainty()
+    structural = Uncertainty.preset("structural")
+    assert set(structural.relative) == set(STRUCTURAL_FIELDS) == {"E", "rho", "J_m", "B_m", "xi"}
+    assert structural.patch_shift_m == 0.0
+    assert all(structural.relative[k] == DEFAULT_RELATIVE[k] for k in STRUCTURAL_FIELDS)
+    half = Uncertainty.preset("default", scale=0.5, spreads={"d31": 0.02, "B_m": 0.0}, kind="normal")
+    assert half.relative["E"] == pytest.approx(0.025) and half.relative["d31"] == 0.02 and "B_m" not in half.relative
+    assert half.patch_shift_m == pytest.approx(0.5 * DEFAULT_PATCH_SHIFT_M) and half.kind == "normal"
+    assert Uncertainty.preset("none", spreads={"E": 0.01}, patch_shift_m=2e-4).relative == {"E": 0.01}
+    # A structural sample leaves the actuator constants and the patches at their nominal values.
+    s = sample(jax.random.key(1), 16, structural)
+    p0 = jf.LinkParams.paper()
+    for name in ("k_m", "d31", "E_c", "r_s"):
+        np.testing.assert_array_equal(np.asarray(getattr(s.params, name))[0], np.asarray(getattr(p0, name)))
+    assert np.ptp(np.asarray(s.params.B_m)) > 0
+    with pytest.raises(ValueError, match="preset must be one of"):
+        Uncertainty.preset("robust")
+    with pytest.raises(ValueError, match="scale must be a finite number >= 0"):
+        Uncertainty.preset(scale=-1.0)
+    with pytest.raises(ValueError, match="unknown or fixed field 'Q'"):
+        Uncertainty.preset(spreads={"Q": 0.1})
+
+
+def test_parse_spread():
+    assert parse_spread("d31=0.05") == ("d31", 0.05)
+    assert parse_spread(" E = 1e-2") == ("E", 0.01)
+    for bad in ("d31", "=0.1", "d31=five"):
+        with pytest.raises(ValueError, match="NAME=VALUE"):
+            parse_spread(bad)

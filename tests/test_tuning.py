@@ -62,6 +62,16 @@ def test_cvar_is_mean_of_worst_tail():
         aggregate(c, "worst")
 
 
+def test_log_risk_downweights_hopeless_plants():
+    c = jnp.array([0.5, 1.0, 3000.0])
+    assert float(aggregate(c, "log")) == pytest.approx(float(np.mean(np.log1p(c))))
+    # Each plant's weight in the gradient is 1 / (n (1 + cost)): the plant at 3000 counts
+    # 2000 times less than the one at 0.5, where the mean weighs them alike.
+    w = jax.grad(lambda x: aggregate(x, "log"))(c)
+    np.testing.assert_allclose(w, 1.0 / (3.0 * (1.0 + c)), rtol=1e-12)
+    np.testing.assert_allclose(jax.grad(lambda x: aggregate(x, "mean"))(c), 1.0 / 3.0, rtol=1e-12)
+
+
 def test_cost_gradient_matches_central_differences(problem):
     space = tuning.gain_space(problem, jf.SMCGains(*_paper_for(problem)), tune_eps=True)
 
@@ -234,6 +244,7 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
     cfg = _write(tmp_path, "[problem]\nt_final = 0.3\n[tuner]\niterations = 2\n")
     out = tmp_path / "robust"
     args = ["tune", "--config", cfg, "--out", str(out), "--quiet", "--robust", "4", "--seed", "3"]
+    args += ["--uncertainty", "structural", "--spread", "d31=0.02"]
     assert main([*args, "--holdout", "6", "--risk", "cvar", "--cvar-alpha", "0.5", "--chunk-size", "2"]) == 0
     text = capsys.readouterr().out
     assert "held-out plants (seed 4)" in text and "robust-tuned" in text and "nominal-tuned" in text
@@ -243,6 +254,9 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
     assert summary["robust"]["n_train"] == 4 and summary["robust"]["seed"] == 3
     assert summary["robust"]["risk"] == "cvar" and summary["robust"]["cvar_alpha"] == 0.5
     assert summary["robust"]["saturate"] is True
+    unc = summary["robust"]["uncertainty"]
+    assert unc["preset"] == "structural" and unc["patch_shift_m"] == 0.0
+    assert set(unc["relative"]) == {"E", "rho", "J_m", "B_m", "xi", "d31"} and unc["relative"]["d31"] == 0.02
     hold = summary["holdout"]
     assert hold["n_samples"] == 6 and hold["seed"] == 4 and hold["saturate"] is True
     for name in ("start gains", "nominal-tuned", "robust-tuned"):
@@ -252,7 +266,12 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
     # The paper gains ask the PZTs for 10^4 V and more: no held-out plant passes.
     assert hold["start gains"]["pass_rate"] == 0.0 and hold["start gains"]["over_voltage"]["input2"] == 6
     assert set(summary["nominal_tuned"]) == set(summary["tuned"])
-    assert summary["tuned"]["gains"] != summary["nominal_tuned"]["gains"]
+    # The robust job starts from the nominal-tuned gains and returns the best gains it has
+    # seen on the training plants: those of the lowest-cost iterate, the start included.
+    robust_history = json.loads((out / "history.json").read_text())["history"]
+    assert robust_history[0]["gains"] == summary["nominal_tuned"]["gains"]
+    best = min(robust_history, key=lambda h: h["cost"])
+    assert summary["tuned"]["gains"] == best["gains"]
     for name in ("history.json", "response.png", "cost_history.png", "checkpoint.json", "checkpoint_nominal.json"):
         assert (out / name).stat().st_size > 0
 
@@ -267,4 +286,10 @@ def test_cli_tune_robust_options_are_checked(tmp_path, capsys):
     assert "--cvar-alpha must lie in [0, 1)" in capsys.readouterr().err
     assert main(["tune", "--out", str(out), "--robust", "2", "--holdout-seed", "0"]) == 2
     assert "--holdout-seed must differ" in capsys.readouterr().err
+    assert main(["tune", "--out", str(out), "--uncertainty", "structural"]) == 2
+    assert "--uncertainty only apply with --robust" in capsys.readouterr().err
+    assert main(["tune", "--out", str(out), "--robust", "2", "--spread", "d31"]) == 2
+    assert "--spread expects NAME=VALUE" in capsys.readouterr().err
+    assert main(["tune", "--out", str(out), "--robust", "2", "--spread", "Young=0.1"]) == 2
+    assert "unknown or fixed field 'Young'" in capsys.readouterr().err
     assert not out.exists()

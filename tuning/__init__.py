@@ -16,10 +16,12 @@ from .montecarlo import build_plants as build_plants
 from .montecarlo import monte_carlo as monte_carlo
 from .montecarlo import robust_cost as robust_cost
 from .montecarlo import robust_evaluate as robust_evaluate
+from .montecarlo import screen as screen
 from .problem import CostWeights as CostWeights
 from .problem import TuningProblem as TuningProblem
 from .problem import default_problem as default_problem
 from .sampling import DEFAULT_RELATIVE as DEFAULT_RELATIVE
+from .sampling import PRESETS as PRESETS
 from .sampling import Samples as Samples
 from .sampling import Uncertainty as Uncertainty
 from .sampling import sample as sample

@@ -6,7 +6,8 @@ channel and writes ``DIR/summary.json``, ``DIR/history.json``, ``DIR/response.pn
 
 ``jaxflex tune --robust N [--seed S] [--risk cvar --cvar-alpha A] [--holdout M]`` first
 runs the nominal job, then tunes from its gains against N training plants drawn from
-``tuning.Uncertainty()`` with key ``S`` (saturated plants, the memory-lean
+``--uncertainty`` (``tuning.Uncertainty.preset``: default, structural or none, with
+``--scale``, ``--spread NAME=VALUE`` and ``--patch-shift-mm``) with key ``S`` (saturated plants, the memory-lean
 ``tuning.montecarlo.robust_evaluate`` cost), and runs the start, nominal-tuned and
 robust-tuned gains on M saturated held-out plants drawn with another key (``--holdout-seed``,
 default S + 1). ``summary.json`` then also holds ``robust``, ``nominal_tuned`` and
@@ -34,6 +35,7 @@ import jaxflex as jf
 
 from .baseline import METHODS, search
 from .config import initial_gains, load_config, problem_from_config, tuner_kwargs
+from .montecarlo_cli import add_uncertainty_args, uncertainty_from_args
 from .report import format_table, plot_history, plot_response, plot_sweep
 from .space import gain_space
 from .sweep import parse_gain_name, sweep
@@ -91,6 +93,12 @@ def _check_robust_args(args: argparse.Namespace) -> None:
     """Refuse robust-tuning options that make no sense, before any computation."""
     robust_only = {"--risk": args.risk, "--cvar-alpha": args.cvar_alpha, "--holdout": args.holdout,
                    "--holdout-seed": args.holdout_seed, "--chunk-size": args.chunk_size}  # fmt: skip
+    uncertainty_defaults = {"--uncertainty": "default", "--scale": 1.0, "--spread": [], "--patch-shift-mm": None,
+                            "--kind": "uniform"}  # fmt: skip
+    for name, default in uncertainty_defaults.items():
+        value = getattr(args, name[2:].replace("-", "_"))
+        if value != default:
+            robust_only[name] = value
     if args.robust is None:
         given = [name for name, v in robust_only.items() if v is not None]
         if given:
@@ -107,14 +115,14 @@ def _check_robust_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--holdout-seed must differ from --seed ({args.seed}): the held-out plants must be new ones")
 
 
-def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int) -> dict:
-    """Pass rates of each gain set on ``n`` plants drawn with ``jax.random.key(seed)``."""
+def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncertainty) -> dict:
+    """Pass rates of each gain set on ``n`` plants drawn from ``uncertainty`` with ``jax.random.key(seed)``."""
     import jax
 
     from .montecarlo import monte_carlo
     from .sampling import sample
 
-    samples = sample(jax.random.key(seed), n)
+    samples = sample(jax.random.key(seed), n, uncertainty)
     out = {"n_samples": n, "seed": seed, "saturate": bool(problem.saturate), "t_final": problem.t_final}
     for name, gains in columns.items():
         res = monte_carlo(gains, samples, problem, progress=False, batch_size=min(batch_size, n + 1))
@@ -130,6 +138,11 @@ def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int) -> dict
             "settle_time_p50_s": res.summary["stats"]["settle_time_s"]["p50"],
         }
     return out
+
+
+def _describe_uncertainty(u) -> str:
+    spreads = ", ".join(f"{k} {v:.3g}" for k, v in u.relative.items()) or "no parameter spread"
+    return f"{u.kind} spreads {spreads}; patch shift {u.patch_shift_m * 1e3:g} mm"
 
 
 def _inputs(problem) -> list[str]:
@@ -216,7 +229,9 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
         + (f" (alpha {alpha:g})" if risk == "cvar" else "")
         + f", {kwargs['iterations']} iterations, training seed {args.seed}, held-out seed {holdout_seed}"
     )
-    train = sample(jax.random.key(args.seed), args.robust)
+    uncertainty = uncertainty_from_args(args)
+    print(f"  plants drawn from: {_describe_uncertainty(uncertainty)}")
+    train = sample(jax.random.key(args.seed), args.robust, uncertainty)
     plants = build_plants(train.params, int(cfg["problem"]["n_elements"]), problem.model.n_modes)
     quiet = args.quiet
     t_nom = time.perf_counter()
@@ -230,7 +245,7 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     t_after = time.perf_counter()
     s, sn = result.summary, nominal.summary
     columns = {"start gains": nominal.initial_gains, "nominal-tuned": nominal.gains, "robust-tuned": result.gains}
-    holdout = _holdout(problem, columns, n_holdout, holdout_seed, 1024)
+    holdout = _holdout(problem, columns, n_holdout, holdout_seed, 1024, uncertainty)
     table = {"start gains": sn["initial"], "nominal-tuned": sn["tuned"], "robust-tuned": s["tuned"]}
     print("on the nominal plant (saturated for the robust-tuned column):")
     print(format_table(table, problem.limits))
@@ -258,6 +273,7 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
             "risk": risk,
             "cvar_alpha": alpha if risk == "cvar" else None,
             "chunk_size": chunk,
+            "uncertainty": {"preset": args.uncertainty, **uncertainty.to_dict()},
             "saturate": True,
             "start": "nominal-tuned",
             "nominal_saturate": bool(nominal_problem.saturate),
@@ -448,14 +464,17 @@ def register(subparsers) -> None:
         "--robust",
         type=_positive_int,
         metavar="N",
-        help="tune on N plants drawn from tuning.Uncertainty() (saturated); compare on held-out plants",
+        help="tune on N plants drawn from the --uncertainty distribution (saturated); compare on held-out plants",
     )
     r.add_argument("--seed", type=int, default=0, help="PRNG seed of the training plants (default 0)")
-    r.add_argument("--risk", choices=("mean", "cvar"), help="risk over the training plants (default mean)")
+    r.add_argument(
+        "--risk", choices=("mean", "cvar", "log"), help="risk over the training plants: mean (default), cvar, log"
+    )
     r.add_argument("--cvar-alpha", type=float, help="CVaR level in [0, 1) with --risk cvar (default 0.9)")
     r.add_argument("--holdout", type=_positive_int, help="held-out plants for the comparison (default 256)")
     r.add_argument("--holdout-seed", type=int, help="PRNG seed of the held-out plants (default seed + 1)")
     r.add_argument("--chunk-size", type=_positive_int, help="plants per checkpointed chunk (default 8)")
+    add_uncertainty_args(p)  # training and held-out plants
     p.set_defaults(func=_run_tune)
 
     s = subparsers.add_parser("sweep", help="simulate a grid of two gains; heat maps, feasible region, baseline")

@@ -30,7 +30,7 @@ import jaxflex as jf
 
 from .problem import TuningProblem
 
-RISKS = ("mean", "cvar")
+RISKS = ("mean", "cvar", "log")
 
 
 def voltage_penalty(u: jax.Array, u_limit: jax.Array, margin: float = 0.0) -> jax.Array:
@@ -131,13 +131,20 @@ def evaluate(problem: TuningProblem, gains: jf.SMCGains, plant: jf.Model | None 
 
 
 def aggregate(costs: jax.Array, risk: str = "mean", cvar_alpha: float = 0.9) -> jax.Array:
-    """Risk measure of a batch of costs: their mean, or CVaR_alpha (mean of the worst 1 - alpha).
+    """Risk measure of a batch of costs: mean, CVaR_alpha or the mean of log(1 + cost).
 
     CVaR takes the mean of the ceil((1 - alpha) n) largest costs (at least one), so
     ``cvar_alpha = 0`` is the mean and ``cvar_alpha -> 1`` the worst case.
+
+    ``"log"`` is the mean of log(1 + cost): a plant's weight in the gradient falls as
+    1 / (1 + cost), so plants far beyond the voltage limits (costs of 10^3 and more) stop
+    dominating and the plants near the pass boundary (costs of order one) decide. It
+    aims at the pass rate; the mean and CVaR aim at the average and the tail.
     """
     if risk == "mean":
         return jnp.mean(costs)
+    if risk == "log":
+        return jnp.mean(jnp.log1p(costs))
     if risk == "cvar":
         n = costs.shape[0]
         m = max(1, min(n, int(-(-(1.0 - cvar_alpha) * n // 1))))

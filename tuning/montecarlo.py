@@ -106,8 +106,9 @@ class MonteCarloResult:
         per_sample: name -> numpy array with the sample axis first: ``peak_voltage_V``
             (n, n_inputs), ``settle_time_s`` (n,; inf: not settled), ``max_modal_tip_m``
             (n, n_modes), ``final_error_m`` (n, n_outputs), ``diverged`` (n,),
-            ``diverged_at_s`` (n,; inf if not), ``passed`` (n,), ``index`` (n,). Metrics of
-            diverged samples are NaN.
+            ``diverged_step`` (n,; the RK4 step it diverged at, -1 if not), ``passed`` (n,), ``index`` (n,),
+            ``input_gain_error`` (n,; max |C A_p B_p G - I| of the sample's plant, see
+            ``input_gain_error``). Metrics of diverged samples are NaN, except the last.
         deviation: name -> the sampled deviations (``Samples.deviation``) as numpy arrays.
         summary: pass rate, failure counts, statistics, sensitivities and the settings
             (JSON-ready; ``summary["failures"]["diverged_indices"]`` lists the diverged samples).
@@ -238,6 +239,19 @@ def _stream(ctrl, gains, y_ref, u_limit, dt, plant, b_dist, x0, noise_std, noise
     return peak_u, settle, peak_modal, y_final - y_ref, div_step
 
 
+def input_gain_error(ctrl, plant: jf.Model) -> jax.Array:
+    """max |C A_p B_p G - I|: how far the decoupled channels of ``plant`` are from y'' = v.
+
+    On the nominal plant C A B G = I (each channel a double integrator with unit gain). On
+    a sampled plant entry (i, j) is the acceleration of output i per unit command of
+    channel j, minus the ideal: 0.1 means a 10 % error in a channel's own gain or a 10 %
+    leak into another channel; above 1 a channel's gain can change sign. Dimensionless.
+    """
+    C, _, _, G = ctrl
+    d = C @ plant.A @ plant.B @ G
+    return jnp.max(jnp.abs(d - jnp.eye(d.shape[0], dtype=d.dtype)))
+
+
 def _via_simulate(model, dec, gains, y_ref, u_limit, dt, plant, x0, cfg):
     """The same metrics from ``jaxflex.simulate``'s stored trajectory."""
     n_steps, switching, tol, explode, save_every, dt_s = cfg
@@ -275,8 +289,10 @@ def _batch_fn(devices: tuple, engine: str, cfg: tuple, n_elements: int, n_modes:
         params, tip, torque, noise_key, noise_on = item
         plant, b_dist, x0 = _plant_inputs(params, tip, torque, n_elements=n_elements, n_modes=n_modes, cross=cross)
         if engine == "stream":
-            return _stream(ctrl, gains, y_ref, u_limit, dt, plant, b_dist, x0, noise_std, noise_key, noise_on, cfg)
-        return _via_simulate(model, dec, gains, y_ref, u_limit, dt, plant, x0, cfg)
+            out = _stream(ctrl, gains, y_ref, u_limit, dt, plant, b_dist, x0, noise_std, noise_key, noise_on, cfg)
+        else:
+            out = _via_simulate(model, dec, gains, y_ref, u_limit, dt, plant, x0, cfg)
+        return (*out, input_gain_error(ctrl, plant))
 
     batched = jax.vmap(one, in_axes=(None, 0))
     # shard_map even on one device: every device count then runs the same per-device
@@ -350,7 +366,8 @@ def run_batch(setup: _Setup, items: tuple, devices: tuple) -> tuple[jax.Array, .
 
     ``items`` is (params, tip_deflection, disturbance_torque, noise_key, noise_on), each with
     the sample axis first; its length must be a multiple of ``len(devices)``.
-    Returns (peak_voltage, settle_time, max_modal_tip, final_error, diverged_step).
+    Returns (peak_voltage, settle_time, max_modal_tip, final_error, diverged_step,
+    input_gain_error).
     """
     fn, mesh = _batch_fn(devices, setup.engine, setup.cfg, setup.n_elements, setup.n_modes, setup.cross)
     n = jax.tree_util.tree_leaves(items)[0].shape[0]
@@ -525,8 +542,85 @@ def monte_carlo(
     return MonteCarloResult(per_sample=per_sample, deviation=deviation, summary=summary, nominal=nominal)
 
 
+def screen(
+    gains: jf.SMCGains,
+    key: jax.Array,
+    n: int = 256,
+    problem: TuningProblem | None = None,
+    uncertainty: Uncertainty | None = None,
+    *,
+    progress: bool | IO = True,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """One-at-a-time screening: which uncertain parameter breaks the controller?
+
+    Runs ``monte_carlo`` once per source of uncertainty of ``uncertainty`` (each field of
+    ``relative`` alone at its spread, then the patch shift alone), each on ``n`` samples
+    drawn with ``key``, and once with all of them together.
+
+    Args:
+        gains, problem: as for ``monte_carlo``.
+        key: PRNG key of every row (the rows differ only in what is varied).
+        n: samples per row.
+        uncertainty: the full distribution (default ``Uncertainty()``); its noise,
+            disturbance and initial deflection are kept in every row.
+        progress: one progress bar over the rows (on stderr or the given stream).
+        **kwargs: passed to ``monte_carlo`` (spec, batch_size, devices, ...).
+
+    Returns:
+        ``{"rows": [...], "all": {...}, "n": n}``; each row holds ``source``, ``spread``,
+        ``pass_rate``, ``diverged``, ``over_voltage`` (samples over any limit, not
+        diverged), ``not_settled`` and the p50 / worst ``input_gain_error``.
+    """
+    from .sampling import sample
+
+    uncertainty = Uncertainty() if uncertainty is None else uncertainty
+    uncertainty.validate()
+    sources = [(name, float(v)) for name, v in uncertainty.relative.items() if v > 0]
+    if uncertainty.patch_shift_m > 0:
+        sources.append(("patch_shift_m", float(uncertainty.patch_shift_m)))
+    if not sources:
+        raise ValueError("screen: the uncertainty varies no parameter (every spread is 0)")
+    bar = None
+    if progress:
+        bar = jf.io.Progress(len(sources) + 1, "screen", stream=None if progress is True else progress)
+
+    def row(source: str, spread: float | None, unc: Uncertainty) -> dict[str, Any]:
+        res = monte_carlo(gains, sample(key, n, unc), problem, uncertainty=unc, progress=False, **kwargs)
+        ps, f = res.per_sample, res.summary["failures"]
+        over = int(
+            np.sum(~ps["diverged"] & np.any(ps["peak_voltage_V"] > np.asarray(res.summary["u_limit_V"]), axis=1))
+        )
+        gain = res.summary["stats"]["input_gain_error"]
+        out = {
+            "source": source,
+            "spread": spread,
+            "pass_rate": res.pass_rate,
+            "diverged": f["diverged"],
+            "over_voltage": over,
+            "not_settled": f["not_settled"],
+            "input_gain_error_p50": gain["p50"],
+            "input_gain_error_worst": gain["worst"],
+        }
+        if bar is not None:
+            bar.update(1, info=f"{source}: pass {res.pass_rate:.0%}")
+        return out
+
+    rows = []
+    for name, spread in sources:
+        if name == "patch_shift_m":
+            unc = dataclasses.replace(uncertainty, relative={}, patch_shift_m=spread)
+        else:
+            unc = dataclasses.replace(uncertainty, relative={name: spread}, patch_shift_m=0.0)
+        rows.append(row(name, spread, unc))
+    everything = row("all", None, uncertainty)
+    if bar is not None:
+        bar.close()
+    return {"rows": rows, "all": everything, "n": int(n)}
+
+
 def _metrics_dict(out: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
-    peak, settle, modal, final, div_step = (np.asarray(a) for a in out)
+    peak, settle, modal, final, div_step, gain_err = (np.asarray(a) for a in out)
     diverged = div_step >= 0
     nan_rows = diverged[:, None]
     return {
@@ -536,6 +630,7 @@ def _metrics_dict(out: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
         "final_error_m": np.where(nan_rows, np.nan, final),
         "diverged": diverged,
         "diverged_step": div_step,
+        "input_gain_error": gain_err,  # a property of the plant: defined for diverged samples too
     }
 
 
@@ -559,7 +654,12 @@ def _columns(per_sample: dict[str, np.ndarray], n_modes: int) -> dict[str, np.nd
     cols.update(
         {f"abs_final_error_{name}_m": np.abs(per_sample["final_error_m"][:, j]) for j, name in enumerate(outputs)}
     )
+    cols["input_gain_error"] = per_sample["input_gain_error"]
     return cols
+
+
+#: Columns that describe the plant, not the run: their statistics include diverged samples.
+_PLANT_COLUMNS = ("input_gain_error",)
 
 
 def deviation_columns(deviation: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -620,14 +720,14 @@ def summarize(
     cols = _columns(per_sample, problem.model.n_modes)
     stats = {}
     for name, col in cols.items():
-        x = col[ok]
+        x = col if name in _PLANT_COLUMNS else col[ok]
         if name == "settle_time_s":
             x = x[np.isfinite(x)]
         stats[name] = _stats(x)
     devs = deviation_columns(deviation)
     sensitivity = {}
     for name, col in cols.items():
-        mask = ok & np.isfinite(col)
+        mask = (True if name in _PLANT_COLUMNS else ok) & np.isfinite(col)
         sensitivity[name] = {d: spearman(v[mask], col[mask]) for d, v in devs.items()}
     diverged_idx = per_sample["index"][per_sample["diverged"]]
     return {
@@ -663,6 +763,7 @@ def _nominal_report(nominal: dict[str, Any]) -> dict[str, Any]:
         "final_error_m": np.asarray(nominal["final_error_m"], float).tolist(),
         "diverged": bool(nominal["diverged"]),
         "passed": bool(nominal["passed"]),
+        "input_gain_error": float(nominal["input_gain_error"]),
     }
 
 

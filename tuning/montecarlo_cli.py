@@ -3,7 +3,8 @@
 Writes ``summary.json`` (pass rate, failures, statistics, sensitivities, settings),
 ``samples.npz`` and ``samples.csv`` (one row per sample: metrics and sampled deviations),
 ``histograms.png`` and ``scatter.png`` (the metrics against the sampled parameters they
-depend on most, by rank correlation) to ``--out``.
+depend on most, by rank correlation) to ``--out``; with ``--screen M`` also ``screen.json``
+and ``screen.png`` (each source of uncertainty alone, M samples each: what breaks the loop).
 """
 
 from __future__ import annotations
@@ -47,8 +48,7 @@ def register(subparsers) -> None:
     p.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: the tuning problem's, 1 ms)")
     p.add_argument("--batch-size", type=_positive_int, default=1024, help="samples per compiled batch (1024)")
     p.add_argument("--engine", choices=("stream", "simulate"), default="stream", help="integration engine")
-    p.add_argument("--kind", choices=("uniform", "normal"), default="uniform", help="distribution of the spreads")
-    p.add_argument("--scale", type=float, default=1.0, help="multiply every default spread by this factor")
+    add_uncertainty_args(p)
     p.add_argument("--tip-deflection-mm", type=float, default=0.0, help="spread of an initial tip deflection [mm]")
     p.add_argument("--disturbance-nm", type=float, default=0.0, help="spread of a constant joint torque [N m]")
     p.add_argument(
@@ -63,8 +63,57 @@ def register(subparsers) -> None:
         default=None,
         help="on a CPU, split it into this many JAX devices (default 1; more can deadlock XLA 0.10's CPU runtime)",
     )
+    p.add_argument(
+        "--screen",
+        type=_positive_int,
+        default=None,
+        metavar="M",
+        help="also screen one source of uncertainty at a time, M samples each (screen.json, screen.png)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def add_uncertainty_args(parser) -> None:
+    """The options that choose the sampled distribution (shared with ``jaxflex tune --robust``)."""
+    g = parser.add_argument_group("uncertainty (tuning.Uncertainty)")
+    g.add_argument(
+        "--uncertainty",
+        choices=("default", "structural", "none"),
+        default="default",
+        help="preset: default (E, rho 5%%, J_m 10%%, B_m 20%%, k_m 5%%, xi 50%%, d31 10%%, E_c 5%%, patches 1 mm), "
+        "structural (only E, rho, J_m, B_m, xi; actuators calibrated) or none",
+    )
+    g.add_argument("--scale", type=float, default=1.0, help="multiply every spread of the preset by this factor")
+    g.add_argument(
+        "--spread",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="relative spread of one LinkParams field, after --scale (repeatable; 0 removes it), e.g. d31=0.02",
+    )
+    g.add_argument("--patch-shift-mm", type=float, default=None, help="spread of the patch positions [mm]")
+    g.add_argument("--kind", choices=("uniform", "normal"), default="uniform", help="distribution of the spreads")
+
+
+def uncertainty_from_args(args: argparse.Namespace, **kwargs: Any):
+    """The ``tuning.Uncertainty`` that ``add_uncertainty_args``' options describe."""
+    from .sampling import Uncertainty, parse_spread
+
+    if not math.isfinite(args.scale) or args.scale < 0:
+        raise ValueError(f"--scale must be a finite number >= 0, got {args.scale}")
+    shift = args.patch_shift_mm
+    if shift is not None and (not math.isfinite(shift) or shift < 0):
+        raise ValueError(f"--patch-shift-mm must be a finite number >= 0, got {shift}")
+    spreads = dict(parse_spread(text) for text in args.spread)
+    return Uncertainty.preset(
+        args.uncertainty,
+        scale=args.scale,
+        spreads=spreads,
+        patch_shift_m=None if shift is None else shift * 1e-3,
+        kind=args.kind,
+        **kwargs,
+    )
 
 
 def _set_host_devices(n: int | None) -> None:
@@ -113,11 +162,11 @@ def run(args: argparse.Namespace) -> int:
 
     import jaxflex as jf
 
-    from .montecarlo import Spec, monte_carlo
+    from .montecarlo import Spec, monte_carlo, screen
     from .problem import default_problem
-    from .sampling import DEFAULT_PATCH_SHIFT_M, DEFAULT_RELATIVE, Uncertainty, sample
+    from .sampling import sample
 
-    for name in ("t_final", "dt", "scale", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm"):
+    for name in ("t_final", "dt", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm"):
         value = getattr(args, name)
         if value is not None and (not math.isfinite(value) or value < 0 or (value == 0 and name in ("t_final", "dt"))):
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got {value}")
@@ -128,10 +177,8 @@ def run(args: argparse.Namespace) -> int:
         overrides["dt"] = args.dt
     problem = default_problem(**overrides)
     gains, source = load_gains(args.gains, problem.n_channels)
-    uncertainty = Uncertainty(
-        relative={k: v * args.scale for k, v in DEFAULT_RELATIVE.items()},
-        patch_shift_m=DEFAULT_PATCH_SHIFT_M * args.scale,
-        kind=args.kind,
+    uncertainty = uncertainty_from_args(
+        args,
         tip_deflection_m=args.tip_deflection_mm * 1e-3,
         disturbance_torque_Nm=args.disturbance_nm,
         noise_std=None
@@ -159,7 +206,56 @@ def run(args: argparse.Namespace) -> int:
     plot_histograms(result, out / "histograms.png")
     plot_scatter(result, out / "scatter.png")
     _print_report(summary)
+    if args.screen is not None:
+        table = screen(gains, jax.random.key(args.seed), args.screen, problem, uncertainty, spec=spec,
+                       batch_size=args.batch_size, engine=args.engine, progress=not args.no_progress)  # fmt: skip
+        table.update(seed=args.seed, gains=summary["gains"], spec=summary["spec"], saturate=bool(problem.saturate))
+        jf.io.atomic_write_json(out / "screen.json", table)
+        plot_screen(table, out / "screen.png")
+        _print_screen(table)
     return 0
+
+
+def _print_screen(table: dict) -> None:
+    print(f"one source of uncertainty at a time, {table['n']} samples each:")
+    print(f"  {'source':<16}{'spread':>8}{'pass':>8}{'diverged':>10}{'over V':>8}{'gain error p50':>16}")
+    for r in [*table["rows"], table["all"]]:
+        spread = "" if r["spread"] is None else f"{r['spread']:g}"
+        print(
+            f"  {r['source']:<16}{spread:>8}{r['pass_rate']:>8.1%}{r['diverged']:>10d}{r['over_voltage']:>8d}"
+            f"{r['input_gain_error_p50']:>16.3g}"
+        )
+
+
+def plot_screen(table: dict, path: pathlib.Path) -> None:
+    """Pass rate and input-gain error per source of uncertainty (one at a time)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import jaxflex as jf
+
+    rows = [*table["rows"], table["all"]]
+    names = [r["source"] + ("" if r["spread"] is None else f" ±{r['spread']:g}") for r in rows]
+    y = np.arange(len(rows))[::-1]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10.0, 0.45 * len(rows) + 1.6), sharey=True)
+    a.barh(y, [r["pass_rate"] for r in rows], color=["tab:blue"] * (len(rows) - 1) + ["tab:gray"])
+    a.set_xlim(0, 1)
+    a.set_xlabel("pass rate")
+    a.set_yticks(y, names, fontsize=8)
+    err = np.array([max(r["input_gain_error_p50"], 1e-16) for r in rows])
+    worst = np.array([max(r["input_gain_error_worst"], 1e-16) for r in rows])
+    b.barh(y, worst, color="tab:orange", alpha=0.4, label="worst")
+    b.barh(y, err, color="tab:orange", label="p50")
+    b.set_xscale("log")
+    b.axvline(1.0, color="k", ls="--", lw=1, label="1: a channel gain can flip sign")
+    b.set_xlabel("input-gain error max|C A_p B_p G - I|")
+    b.legend(fontsize=7)
+    fig.suptitle(f"One source of uncertainty at a time ({table['n']} samples each)", fontsize=11)
+    fig.tight_layout()
+    jf.io.atomic_savefig(fig, path, dpi=100)
+    plt.close(fig)
 
 
 def _table(result) -> dict[str, np.ndarray]:
@@ -212,7 +308,7 @@ def plot_histograms(result, path: pathlib.Path) -> None:
     fig, axes = plt.subplots(2, math.ceil(len(names) / 2), figsize=(4.2 * math.ceil(len(names) / 2), 7.0))
     for ax, name in zip(axes.flat, names):
         x = cols[name]
-        log = name.startswith(("peak_voltage", "max_modal", "abs_final"))
+        log = name.startswith(("peak_voltage", "max_modal", "abs_final", "input_gain"))
         good = ok & np.isfinite(x) & ((x > 0) if log else True)
         if not np.any(good):
             ax.set_title(f"{name}\n(no finite values)", fontsize=9)

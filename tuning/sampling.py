@@ -45,6 +45,12 @@ DEFAULT_RELATIVE: Mapping[str, float] = {
 }
 #: Default absolute shift of every PZT patch along the beam [m] (±1 mm bonding tolerance).
 DEFAULT_PATCH_SHIFT_M = 1e-3
+#: Fields of ``DEFAULT_RELATIVE`` that the ``"structural"`` preset keeps: the link's
+#: structure, its damping and the motor-side inertia and friction. Its actuator constants
+#: (k_m, d31, E_c) and the patch positions count as calibrated.
+STRUCTURAL_FIELDS = ("E", "rho", "J_m", "B_m", "xi")
+#: Named distributions (``Uncertainty.preset``).
+PRESETS = ("default", "structural", "none")
 
 KINDS = ("uniform", "normal")
 _FIELDS = tuple(f.name for f in dataclasses.fields(jf.LinkParams))
@@ -87,6 +93,46 @@ class Uncertainty:
     def none(cls) -> Uncertainty:
         """No uncertainty at all: every sample is the nominal plant."""
         return cls(relative={}, patch_shift_m=0.0)
+
+    @classmethod
+    def preset(
+        cls,
+        name: str = "default",
+        *,
+        scale: float = 1.0,
+        spreads: Mapping[str, float] | None = None,
+        patch_shift_m: float | None = None,
+        **kwargs: Any,
+    ) -> Uncertainty:
+        """A named distribution, optionally rescaled and with some spreads overridden.
+
+        Args:
+            name: ``"default"`` (``DEFAULT_RELATIVE`` and ±1 mm patch shift),
+                ``"structural"`` (only ``STRUCTURAL_FIELDS``: E, rho, J_m, B_m, xi at their
+                default spreads; k_m, d31, E_c and the patch positions calibrated) or
+                ``"none"``.
+            scale: factor on every spread of the preset, the patch shift included.
+            spreads: field -> relative spread, applied after ``scale`` (0 removes a field).
+            patch_shift_m: the patch-position spread [m], applied after ``scale``.
+            **kwargs: the other ``Uncertainty`` fields (kind, tip_deflection_m, ...).
+        """
+        if name not in PRESETS:
+            raise ValueError(f"uncertainty preset must be one of {PRESETS}, got {name!r}")
+        if not (isinstance(scale, (int, float, np.floating, np.integer)) and math.isfinite(scale) and scale >= 0):
+            raise ValueError(f"uncertainty scale must be a finite number >= 0, got {scale!r}")
+        if name == "default":
+            relative, shift = dict(DEFAULT_RELATIVE), DEFAULT_PATCH_SHIFT_M
+        elif name == "structural":
+            relative, shift = {k: DEFAULT_RELATIVE[k] for k in STRUCTURAL_FIELDS}, 0.0
+        else:
+            relative, shift = {}, 0.0
+        relative = {k: v * scale for k, v in relative.items()}
+        relative.update(dict(spreads or {}))
+        relative = {k: v for k, v in relative.items() if v != 0}
+        shift = shift * scale if patch_shift_m is None else patch_shift_m
+        out = cls(relative=relative, patch_shift_m=shift, **kwargs)
+        out.validate()
+        return out
 
     def validate(self, n_states: int | None = None) -> None:
         """Raise ``ValueError`` naming a bad field, its value and the valid range."""
@@ -168,6 +214,19 @@ class Samples:
     def take(self, idx: Any) -> Samples:
         """The samples at positions ``idx`` (an index array or a slice)."""
         return jax.tree_util.tree_map(lambda a: a[idx], self)
+
+
+def parse_spread(text: str) -> tuple[str, float]:
+    """``"NAME=VALUE"`` (a ``LinkParams`` field and its relative spread) -> (name, value)."""
+    name, sep, value = text.partition("=")
+    name = name.strip()
+    try:
+        number = float(value) if sep else None
+    except ValueError:
+        number = None
+    if not name or number is None:
+        raise ValueError(f"--spread expects NAME=VALUE (e.g. d31=0.05), got {text!r}")
+    return name, number
 
 
 def _draw(key: jax.Array, kind: str, shape: tuple[int, ...], dtype: Any) -> jax.Array:
