@@ -253,3 +253,20 @@ def test_screen_varies_one_source_at_a_time(problem):
     assert rows["k_m"]["pass_rate"] == one.pass_rate
     with pytest.raises(ValueError, match="varies no parameter"):
         tuning.screen(GAINS, jax.random.key(2), N, problem, Uncertainty.none(), progress=False)
+
+
+def test_build_plants_compiles_once_per_batch_shape():
+    from tuning.montecarlo import _plant_builder
+
+    a = sample(jax.random.key(0), 3, MILD).params
+    b = sample(jax.random.key(1), 3, MILD).params
+    pa = build_plants(a)
+    fn = _plant_builder(40, 2, True)
+    before = fn._cache_size()
+    pb = build_plants(b)  # new parameters, same batch shape: no new compilation
+    assert fn._cache_size() == before >= 1
+    assert not np.array_equal(np.asarray(pa.A), np.asarray(pb.A))
+    # A batched eigenproblem rounds differently from a single one (measured ~5e-11 relative
+    # on the 10^6-sized stiffness entries).
+    one = jf.build_model(jax.tree_util.tree_map(lambda x: x[1], a))
+    np.testing.assert_allclose(np.asarray(pa.A[1]), np.asarray(one.A), rtol=1e-9, atol=0)

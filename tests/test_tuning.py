@@ -62,16 +62,6 @@ def test_cvar_is_mean_of_worst_tail():
         aggregate(c, "worst")
 
 
-def test_log_risk_downweights_hopeless_plants():
-    c = jnp.array([0.5, 1.0, 3000.0])
-    assert float(aggregate(c, "log")) == pytest.approx(float(np.mean(np.log1p(c))))
-    # Each plant's weight in the gradient is 1 / (n (1 + cost)): the plant at 3000 counts
-    # 2000 times less than the one at 0.5, where the mean weighs them alike.
-    w = jax.grad(lambda x: aggregate(x, "log"))(c)
-    np.testing.assert_allclose(w, 1.0 / (3.0 * (1.0 + c)), rtol=1e-12)
-    np.testing.assert_allclose(jax.grad(lambda x: aggregate(x, "mean"))(c), 1.0 / 3.0, rtol=1e-12)
-
-
 def test_cost_gradient_matches_central_differences(problem):
     space = tuning.gain_space(problem, jf.SMCGains(*_paper_for(problem)), tune_eps=True)
 
@@ -157,6 +147,43 @@ def test_resume_continues_from_checkpoint(problem, tmp_path):
     with pytest.raises(ValueError, match="different problem"):
         tuning.tune(problem.replace(u_limit=(10.0, 150.0, 150.0)), iterations=6, checkpoint_path=ckpt, resume=True,
                     progress=False)  # fmt: skip
+
+
+def test_pass_risk_is_the_soft_failure_rate(problem):
+    params = jf.LinkParams.paper()
+    batch = [params.replace(E=params.E * f) for f in (0.97, 1.0, 1.03)]
+    plants = jax.vmap(lambda p: jf.build_model(p))(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *batch))
+    # Gains that settle a short slew well inside the limits on the nominal plant.
+    # An 86 um move with k_theta = 0.01 m/s^2 (PZT 2 at ~108 V) settles within the 0.5 s.
+    g = jf.SMCGains.create([20.0, 10.0, 10.0], [0.01, 0.1, 0.01], [0.01 / 1000, 1e-4, 1e-5])
+    short = problem.replace(y_ref=np.asarray(problem.y_ref) * 1e-4)
+    res = tuning.evaluate_batch_plants(short, g, plants, "pass")
+    w = short.weights
+    per = jax.vmap(lambda p: tuning.evaluate(short, g, p))(plants)
+    margin = np.maximum.reduce(
+        [
+            np.max(np.log(np.asarray(per["peak_voltage_V"]) / short.limits[None, :]), axis=1),
+            np.log(np.abs(np.asarray(per["final_error"])[:, 0]) / (w.settle_tol * short.slew)),
+            np.max(np.log(np.asarray(per["max_modal_tip_m"]) / w.pass_modal_tip_m), axis=1),
+        ]
+    )
+    np.testing.assert_allclose(per["pass_margin"], margin, rtol=1e-12)
+    soft = 1.0 / (1.0 + np.exp(-margin / w.pass_temperature))
+    np.testing.assert_allclose(res["cost"], soft.mean(), rtol=1e-12)
+    # The nominal plant passes, its voltage 0.62 in log units inside the limit (108 V of
+    # 200 V): its soft failure is ~0.2 %.
+    assert per["pass_margin"][1] == pytest.approx(np.log(107.56 / 200.0), abs=1e-3) and soft[1] < 3e-3
+    # A diverged plant (NaN indicator) counts as one failure.
+    bad = dict(per, soft_fail=per["soft_fail"].at[0].set(jnp.nan))
+    agg = tuning.cost.aggregate_plants(bad, "pass")
+    np.testing.assert_allclose(agg["cost"], (1.0 + soft[1] + soft[2]) / 3.0, rtol=1e-12)
+    # It has a gradient, and the tuner takes it as a risk.
+    grad = jax.grad(lambda gg: tuning.evaluate_batch_plants(short, gg, plants, "pass")["cost"])(g)
+    # The binding criterion is PZT 2's peak, set by k_theta at the start: a larger k_theta
+    # fails more often, and lambda does not enter.
+    assert float(grad.k[0]) > 0 and np.all(np.asarray(grad.lam) == 0)
+    with pytest.raises(ValueError, match="aggregates pass margins"):
+        aggregate(jnp.ones(3), "pass")
 
 
 def test_robust_tuning_over_a_batch_of_plants(problem):
@@ -265,6 +292,7 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
         assert hold[name]["n_pass"] == round(rate * 6)
     # The paper gains ask the PZTs for 10^4 V and more: no held-out plant passes.
     assert hold["start gains"]["pass_rate"] == 0.0 and hold["start gains"]["over_voltage"]["input2"] == 6
+    assert hold["start gains"]["over_any_voltage"] == 6
     assert set(summary["nominal_tuned"]) == set(summary["tuned"])
     # The robust job starts from the nominal-tuned gains and returns the best gains it has
     # seen on the training plants: those of the lowest-cost iterate, the start included.

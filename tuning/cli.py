@@ -132,6 +132,12 @@ def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncerta
             "n_pass": res.summary["n_pass"],
             "diverged": f["diverged"],
             "over_voltage": f["voltage"],
+            "over_any_voltage": int(
+                np.sum(
+                    ~res.per_sample["diverged"]
+                    & np.any(res.per_sample["peak_voltage_V"] > problem.limits[None, :], axis=1)
+                )
+            ),
             "not_settled": f["not_settled"],
             "modal_tip": f["modal_tip"],
             "peak_voltage_p95_V": [res.summary["stats"][f"peak_voltage_{c}_V"]["p95"] for c in _inputs(problem)],
@@ -255,7 +261,7 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     print(f"  {'':<{w}}  {'pass rate':>9}  {'diverged':>8}  {'over V':>6}  {'not settled':>11}")
     for name in names:
         h = holdout[name]
-        print(f"  {name:<{w}}  {h['pass_rate']:>9.1%}  {h['diverged']:>8d}  {sum(h['over_voltage'].values()):>6d}"
+        print(f"  {name:<{w}}  {h['pass_rate']:>9.1%}  {h['diverged']:>8d}  {h['over_any_voltage']:>6d}"
               f"  {h['not_settled']:>11d}")  # fmt: skip
     print(
         f"closed-loop simulations: nominal {nominal.n_simulations}, robust {result.n_simulations} "
@@ -468,7 +474,9 @@ def register(subparsers) -> None:
     )
     r.add_argument("--seed", type=int, default=0, help="PRNG seed of the training plants (default 0)")
     r.add_argument(
-        "--risk", choices=("mean", "cvar", "log"), help="risk over the training plants: mean (default), cvar, log"
+        "--risk",
+        choices=("mean", "cvar", "pass"),
+        help="risk over the training plants: mean (default), cvar or pass (the soft failure rate)",
     )
     r.add_argument("--cvar-alpha", type=float, help="CVaR level in [0, 1) with --risk cvar (default 0.9)")
     r.add_argument("--holdout", type=_positive_int, help="held-out plants for the comparison (default 256)")

@@ -11,6 +11,16 @@ u_i the commanded voltages and U_i their limits:
     effort    = (1/T) ∫ mean_i (u_i / U_i)² dt
     chatter   = mean_i TV(u_i) / (2 U_i)                          full-limit swings
 
+For robust tuning the per-plant costs are aggregated by a risk measure (``aggregate``); the
+``"pass"`` risk instead uses each plant's pass margin (``pass_margin``), the largest of
+
+    ln(max_t |u_i| / U_i)            every commanded voltage within its limit
+    ln(|e(T)| / tol)                 the joint inside the settling band at the horizon
+    ln(max_t |y_i| / pass_modal_tip) every modal tip contribution below the threshold
+
+(negative: the plant passes, with that much margin in log units), and minimises the soft
+failure rate mean σ(margin / pass_temperature).
+
 σ is the logistic function. For an exponentially settling error the soft indicator is
 symmetric about the crossing of the band, so its integral equals the settle time (last
 time outside the band) whatever the width; unlike the hard settle time it has a gradient.
@@ -30,7 +40,7 @@ import jaxflex as jf
 
 from .problem import TuningProblem
 
-RISKS = ("mean", "cvar", "log")
+RISKS = ("mean", "cvar", "pass")
 
 
 def voltage_penalty(u: jax.Array, u_limit: jax.Array, margin: float = 0.0) -> jax.Array:
@@ -106,10 +116,31 @@ def simulate_gains(problem: TuningProblem, gains: jf.SMCGains, plant: jf.Model |
     )
 
 
+def pass_margin(problem: TuningProblem, peak_v: jax.Array, final_error: jax.Array, modal_tip: jax.Array) -> jax.Array:
+    """Largest log-ratio of a pass criterion to its threshold (< 0: the plant passes) [-].
+
+    The criteria are ``tuning.Spec``'s defaults: every peak commanded voltage within its
+    limit, the joint inside the settling band (``settle_tol`` of the slew) at the horizon,
+    and every peak modal tip contribution below ``weights.pass_modal_tip_m``.
+    """
+    w = problem.weights
+    limits = jnp.asarray(problem.limits, dtype=peak_v.dtype)
+    tiny = jnp.finfo(peak_v.dtype).tiny
+    margins = jnp.concatenate(
+        [
+            jnp.log(jnp.maximum(peak_v, tiny) / limits),
+            jnp.log(jnp.maximum(jnp.abs(final_error[:1]), tiny) / (w.settle_tol * abs(problem.slew))),
+            jnp.log(jnp.maximum(modal_tip, tiny) / w.pass_modal_tip_m),
+        ]
+    )
+    return jnp.max(margins)
+
+
 def evaluate(problem: TuningProblem, gains: jf.SMCGains, plant: jf.Model | None = None) -> dict[str, jax.Array]:
     """Cost, its terms and the report metrics of one gain set on one plant (pure JAX).
 
-    Returns a dict with ``cost`` (-), ``terms`` (dict), ``peak_voltage_V`` (n_inputs,),
+    Returns a dict with ``cost`` (-), ``terms`` (dict), ``pass_margin`` and ``soft_fail``
+    (``pass_margin``; σ(margin / pass_temperature)), ``peak_voltage_V`` (n_inputs,),
     ``settle_time_s`` (last time outside 1% of the slew, ``inf`` if never settled),
     ``soft_settle_s``, ``max_modal_tip_m`` (n_modes,), ``final_error`` (n_outputs, m) and
     ``feasible`` (every commanded voltage within its limit).
@@ -118,33 +149,34 @@ def evaluate(problem: TuningProblem, gains: jf.SMCGains, plant: jf.Model | None 
     terms = cost_terms(problem, traj)
     y_ref = jnp.asarray(problem.y_ref, dtype=traj.y.dtype)
     peak = jf.peak_voltage(traj)
+    final = jf.final_error(traj, y_ref)
+    modal = jf.max_modal_tip(traj)
+    margin = pass_margin(problem, peak, final, modal)
     return {
+        "pass_margin": margin,
+        "soft_fail": jax.nn.sigmoid(margin / problem.weights.pass_temperature),
         "cost": total_cost(problem, terms),
         "terms": terms,
         "peak_voltage_V": peak,
         "settle_time_s": jf.settle_time(traj.t, traj.y[:, 0], y_ref[0], problem.weights.settle_tol),
         "soft_settle_s": terms["settle"] * problem.t_final,
-        "max_modal_tip_m": jf.max_modal_tip(traj),
-        "final_error": jf.final_error(traj, y_ref),
+        "max_modal_tip_m": modal,
+        "final_error": final,
         "feasible": jnp.all(peak <= jnp.asarray(problem.limits, dtype=peak.dtype)),
     }
 
 
 def aggregate(costs: jax.Array, risk: str = "mean", cvar_alpha: float = 0.9) -> jax.Array:
-    """Risk measure of a batch of costs: mean, CVaR_alpha or the mean of log(1 + cost).
+    """Risk measure of a batch of costs: their mean, or CVaR_alpha (mean of the worst 1 - alpha).
 
     CVaR takes the mean of the ceil((1 - alpha) n) largest costs (at least one), so
-    ``cvar_alpha = 0`` is the mean and ``cvar_alpha -> 1`` the worst case.
-
-    ``"log"`` is the mean of log(1 + cost): a plant's weight in the gradient falls as
-    1 / (1 + cost), so plants far beyond the voltage limits (costs of 10^3 and more) stop
-    dominating and the plants near the pass boundary (costs of order one) decide. It
-    aims at the pass rate; the mean and CVaR aim at the average and the tail.
+    ``cvar_alpha = 0`` is the mean and ``cvar_alpha -> 1`` the worst case. (``"pass"``, the
+    soft failure rate, needs the plants' pass margins: ``aggregate_plants``.)
     """
     if risk == "mean":
         return jnp.mean(costs)
-    if risk == "log":
-        return jnp.mean(jnp.log1p(costs))
+    if risk == "pass":
+        raise ValueError('risk="pass" aggregates pass margins, not costs: use aggregate_plants')
     if risk == "cvar":
         n = costs.shape[0]
         m = max(1, min(n, int(-(-(1.0 - cvar_alpha) * n // 1))))
@@ -168,12 +200,17 @@ def evaluate_batch_plants(
 def aggregate_plants(per_plant: dict[str, Any], risk: str = "mean", cvar_alpha: float = 0.9) -> dict[str, Any]:
     """Combine per-plant ``evaluate`` results (leading plant axis) into one batch result.
 
-    ``cost`` is the risk measure of the plants' costs (``aggregate``), ``plant_costs`` keeps
-    them, ``terms`` are means, and the metrics are worst cases over the batch.
+    ``cost`` is the risk measure of the plants' costs (``aggregate``) or, for ``risk="pass"``,
+    the mean of their ``soft_fail`` indicators; ``plant_costs`` keeps the costs, ``terms``
+    are means, and the metrics are worst cases over the batch.
     """
     out = dict(per_plant)
     out["plant_costs"] = per_plant["cost"]
-    out["cost"] = aggregate(per_plant["cost"], risk, cvar_alpha)
+    if risk == "pass":
+        # The soft failure rate; a non-finite indicator (a diverged plant) counts as failed.
+        out["cost"] = jnp.mean(jnp.where(jnp.isfinite(per_plant["soft_fail"]), per_plant["soft_fail"], 1.0))
+    else:
+        out["cost"] = aggregate(per_plant["cost"], risk, cvar_alpha)
     out["terms"] = {k: jnp.mean(v) for k, v in per_plant["terms"].items()}
     out["peak_voltage_V"] = jnp.max(per_plant["peak_voltage_V"], axis=0)
     out["settle_time_s"] = jnp.max(per_plant["settle_time_s"])

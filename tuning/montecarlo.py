@@ -849,5 +849,10 @@ def build_plants(
 ) -> jf.Model:
     """``jaxflex.build_model`` over a batch of parameters (``vmap``, one eigenproblem each)."""
     params.validate()
-    fn = jax.jit(jax.vmap(lambda p: jf.build_model(p, n_elements, n_modes, pzt_cross_stiffness=pzt_cross_stiffness)))
-    return fn(params)
+    return _plant_builder(int(n_elements), int(n_modes), bool(pzt_cross_stiffness))(params)
+
+
+@functools.lru_cache(maxsize=16)
+def _plant_builder(n_elements: int, n_modes: int, cross: bool):
+    """One jitted batch builder per discretisation (compiled once per batch shape)."""
+    return jax.jit(jax.vmap(lambda p: jf.build_model(p, n_elements, n_modes, pzt_cross_stiffness=cross)))

@@ -56,6 +56,10 @@ class CostWeights:
         settle_width: softness of the settle indicator in e-folds of the error (1.0).
         vib_scale_m: modal tip displacement [m] that counts as one unit of vibration.
         voltage_margin: fraction of each limit kept in reserve by the penalty.
+        pass_modal_tip_m: the ``risk="pass"`` criterion's largest modal tip contribution [m]
+            (5 mm, as ``tuning.Spec``).
+        pass_temperature: softness of the ``risk="pass"`` indicator, in log units of the
+            margins (0.1: a plant 10 % inside every criterion counts as ~73 % passed).
     """
 
     settle: float = 1.0
@@ -68,6 +72,8 @@ class CostWeights:
     settle_width: float = 1.0
     vib_scale_m: float = 1e-3
     voltage_margin: float = 0.01
+    pass_modal_tip_m: float = 5e-3
+    pass_temperature: float = 0.1
 
     def validate(self) -> None:
         for name in ("settle", "track", "vibration", "voltage", "effort", "chatter"):
@@ -76,6 +82,8 @@ class CostWeights:
         _check("cost.settle_width", self.settle_width, 0.0, 100.0, lo_open=True)
         _check("cost.vib_scale_m", self.vib_scale_m, 0.0, 10.0, lo_open=True)
         _check("cost.voltage_margin", self.voltage_margin, 0.0, 0.5, hi_open=True)
+        _check("cost.pass_modal_tip_m", self.pass_modal_tip_m, 0.0, 10.0, lo_open=True)
+        _check("cost.pass_temperature", self.pass_temperature, 0.0, 10.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -249,8 +249,8 @@ def tune(
         lam_bounds: bounds on λ [1/s] (upper one capped at ``problem.rate_limit()``).
         k_span: each k may move by this factor from its initial value.
         plants: optional batch of plants (``jf.Model`` with a leading axis) for robust tuning.
-        risk: ``"mean"``, ``"cvar"`` or ``"log"`` over ``plants`` (``tuning.cost.aggregate``);
-            ``cvar_alpha`` the CVaR level in [0, 1).
+        risk: ``"mean"``, ``"cvar"`` or ``"pass"`` (the soft failure rate) over ``plants``
+            (``tuning.cost.aggregate_plants``); ``cvar_alpha`` the CVaR level in [0, 1).
         chunk_size: plants per checkpointed chunk of the robust cost (memory ~ chunk_size
             trajectories in the reverse pass; the result does not depend on it).
         checkpoint_path: JSON file for the best point and the optimiser state (None: none).
