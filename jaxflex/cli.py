@@ -21,6 +21,7 @@ SUBCOMMAND_MODULES = [
     "tuning.cli",
     "tuning.bench",
     "tuning.montecarlo_cli",
+    "tuning.memory_bench",
 ]
 
 

@@ -231,7 +231,7 @@ def test_input_gain_error_is_the_decoupling_mismatch(problem):
     assert np.max(np.abs(_motor_part(problem))) > 100
     st = res.summary["stats"]["input_gain_error"]
     assert st["n"] == N and st["worst"] == pytest.approx(expected.max(), rel=1e-6)
-    # |d| is V-shaped in d, so its rank correlation with d is weak; with |d| it is perfect.
+    # The error follows |d|: it spreads over the samples, the nominal one at zero.
     assert res.summary["stats"]["input_gain_error"]["p5"] < res.summary["stats"]["input_gain_error"]["p95"]
 
 
@@ -270,3 +270,20 @@ def test_build_plants_compiles_once_per_batch_shape():
     # on the 10^6-sized stiffness entries).
     one = jf.build_model(jax.tree_util.tree_map(lambda x: x[1], a))
     np.testing.assert_allclose(np.asarray(pa.A[1]), np.asarray(one.A), rtol=1e-9, atol=0)
+
+
+def test_robust_memory_bench_measures_one_step(tmp_path, capsys):
+    out = tmp_path / "mem"
+    args = ["robust-memory", "--plants", "3", "--chunk-size", "2", "--t-final", "0.05", "--out", str(out)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "one robust tuning step: risk pass" in text and "peak RSS" in text
+    (row,) = json.loads((out / "robust_memory.json").read_text())["rows"]
+    assert row["plants"] == 3 and row["chunk_size"] == 2 and row["checkpoint"] is True
+    assert row["peak_rss_MiB"] >= row["rss_before_step_MiB"] > 50
+    assert row["grad_finite"] and 0.0 <= row["value"] <= 1.0  # a soft failure rate
+    assert main(["robust-memory", "--t-final", "0.0105", "--dt", "1e-3", "--out", str(out)]) == 2
+    assert "multiple of --dt" in capsys.readouterr().err
+    for bad in ("inf", "nan", "-1"):
+        assert main(["robust-memory", "--t-final", bad, "--out", str(out)]) == 2
+        assert "--t-final must be a finite number > 0" in capsys.readouterr().err

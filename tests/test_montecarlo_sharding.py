@@ -92,8 +92,9 @@ def test_four_devices_give_the_single_device_numbers():
     print(res)
     assert res["n_devices"] == [1, 4]
     assert res["diverged"] == 0
-    # Measured: bit-identical (res["identical"]), the narrow and the default spreads alike.
-    # The bound is the acceptance's 1e-12 relative, on every metric of every sample.
+    # Every device runs the same per-device program on the same per-device batch shape, so
+    # the numbers are bit-identical, for the narrow and the default spreads alike.
+    assert res["identical"] == [True, True], res
     for name, rel in [*res["rel"].items(), *res["wide_rel"].items()]:
         assert rel <= 1e-12, (name, rel)
     assert res["pass"][0] == res["pass"][1]

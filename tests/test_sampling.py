@@ -113,6 +113,12 @@ def test_presets_scale_and_override():
         Uncertainty.preset(scale=-1.0)
     with pytest.raises(ValueError, match="unknown or fixed field 'Q'"):
         Uncertainty.preset(spreads={"Q": 0.1})
+    with pytest.raises(ValueError, match="unknown or fixed field 'Young'"):
+        Uncertainty.preset(spreads={"Young": 0.0})  # a zero spread of a typo is still a typo
+    with pytest.raises(ValueError, match=r"relative\['xi'\] = 1.5 .* after scaling the 'default' preset by scale = 3"):
+        Uncertainty.preset(scale=3.0)
+    with pytest.raises(ValueError, match="scale must be a finite number"):
+        Uncertainty.preset(scale=True)
 
 
 def test_parse_spread():

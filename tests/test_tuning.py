@@ -101,6 +101,21 @@ def test_tune_compiles_once_and_reduces_cost(problem):
     assert res.summary["initial"]["peak_voltage_V"] == pytest.approx(res.history[0]["peak_voltage_V"], rel=1e-9)
 
 
+def test_tuned_eps_starts_from_the_initial_gains_own_eps(problem):
+    # With tune_eps the rate k/eps is a free parameter: a run continued from tuned gains
+    # starts at their eps; without it eps follows the problem's rule (k / eps_rate).
+    k = np.array([2.0, 0.1, 0.01])
+    g = jf.SMCGains.create([10.0, 10.0, 10.0], k, k / np.array([700.0, 300.0, 500.0]))
+    free = tuning.tune(problem, g, iterations=1, tune_eps=True, progress=False)
+    np.testing.assert_allclose(free.initial_gains.eps, g.eps, rtol=1e-12)
+    rule = tuning.tune(problem, g, iterations=1, progress=False)
+    np.testing.assert_allclose(rule.initial_gains.eps, k / problem.eps_rate, rtol=1e-12)
+    # Gains at the rate bound up to round-off (as a tuned result comes back) are accepted.
+    edge = jf.SMCGains.create(g.lam, k, k / (problem.rate_limit() * (1 + 1e-13)) * (1 - 1e-13))
+    assert float(np.max(np.asarray(edge.k) / np.asarray(edge.eps))) > problem.rate_limit()
+    tuning.tune(problem, edge, iterations=1, tune_eps=True, progress=False)
+
+
 def test_mask_fixes_gains(problem):
     res = tuning.tune(problem, iterations=2, free_lam=False, free_k=[True, False, False], progress=False)
     assert res.space.names() == ["log_k_theta"]
@@ -173,17 +188,47 @@ def test_pass_risk_is_the_soft_failure_rate(problem):
     # The nominal plant passes, its voltage 0.62 in log units inside the limit (108 V of
     # 200 V): its soft failure is ~0.2 %.
     assert per["pass_margin"][1] == pytest.approx(np.log(107.56 / 200.0), abs=1e-3) and soft[1] < 3e-3
-    # A diverged plant (NaN indicator) counts as one failure.
-    bad = dict(per, soft_fail=per["soft_fail"].at[0].set(jnp.nan))
-    agg = tuning.cost.aggregate_plants(bad, "pass")
-    np.testing.assert_allclose(agg["cost"], (1.0 + soft[1] + soft[2]) / 3.0, rtol=1e-12)
-    # It has a gradient, and the tuner takes it as a risk.
+    # It has a gradient.
     grad = jax.grad(lambda gg: tuning.evaluate_batch_plants(short, gg, plants, "pass")["cost"])(g)
     # The binding criterion is PZT 2's peak, set by k_theta at the start: a larger k_theta
     # fails more often, and lambda does not enter.
     assert float(grad.k[0]) > 0 and np.all(np.asarray(grad.lam) == 0)
     with pytest.raises(ValueError, match="aggregates pass margins"):
         aggregate(jnp.ones(3), "pass")
+
+
+def test_pass_risk_counts_a_diverged_plant_as_a_failure_with_zero_gradient(problem):
+    from tuning.montecarlo import robust_evaluate
+
+    params = jf.LinkParams.paper()
+    # Plant 0: a beam 10^4 times stiffer, far outside RK4's stability region: it diverges.
+    batch = [params.replace(E=params.E * f) for f in (1e4, 1.0, 1.03)]
+    plants = jax.vmap(lambda p: jf.build_model(p))(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *batch))
+    healthy = jax.tree_util.tree_map(lambda a: a[1:], plants)
+    g = jf.SMCGains.create([20.0, 10.0, 10.0], [0.01, 0.1, 0.01], [0.01 / 1000, 1e-4, 1e-5])
+    short = problem.replace(y_ref=np.asarray(problem.y_ref) * 1e-4)
+
+    def cost(gg, pl, chunked=False):
+        if chunked:
+            return robust_evaluate(short, gg, pl, "pass", chunk_size=2)["cost"]
+        return tuning.evaluate_batch_plants(short, gg, pl, "pass")["cost"]
+
+    per = tuning.evaluate_batch_plants(short, g, plants, "mean")
+    assert not np.isfinite(per["plant_costs"][0]) and np.all(np.isfinite(per["plant_costs"][1:]))
+    value, grad = jax.value_and_grad(cost)(g, plants)
+    ok_value, ok_grad = jax.value_and_grad(cost)(g, healthy)
+    # One failure out of three; the diverged plant adds nothing to the gradient.
+    np.testing.assert_allclose(value, (1.0 + 2.0 * ok_value) / 3.0, rtol=1e-12)
+    np.testing.assert_allclose(grad.k, 2.0 / 3.0 * np.asarray(ok_grad.k), rtol=1e-9)
+    assert float(grad.k[0]) > 0
+    # The chunked, checkpointed cost of the tuner agrees, in reverse and in forward mode.
+    c_value, c_grad = jax.value_and_grad(lambda gg: cost(gg, plants, True))(g)
+    np.testing.assert_allclose(c_value, value, rtol=1e-12)
+    np.testing.assert_allclose(c_grad.k, grad.k, rtol=1e-9)
+    fwd = jax.jacfwd(lambda gg: cost(gg, plants, True))(g)
+    np.testing.assert_allclose(fwd.k, grad.k, rtol=1e-9)
+    res = tuning.tune(short, g, iterations=2, plants=plants, risk="pass", chunk_size=2, progress=False)
+    assert res.n_rejected == 0 and len(res.history) == 2
 
 
 def test_robust_tuning_over_a_batch_of_plants(problem):
@@ -215,6 +260,10 @@ def test_bad_settings_name_the_parameter(problem):
         tuning.tune(problem, iterations=1, free_lam=[True, False], progress=False)
     with pytest.raises(ValueError, match=r"problem\.eps_rate"):
         problem.replace(eps_rate=5000.0).validate()
+    with pytest.raises(ValueError, match="risk='pass' aggregates over a batch of plants"):
+        tuning.tune(problem, iterations=1, risk="pass", progress=False)
+    with pytest.raises(ValueError, match=r"cost\.pass_temperature must lie in \(0, 10\]"):
+        tuning.CostWeights(pass_temperature=0.0).validate()
 
 
 def _write(tmp_path, text):

@@ -119,9 +119,11 @@ def simulate_gains(problem: TuningProblem, gains: jf.SMCGains, plant: jf.Model |
 def pass_margin(problem: TuningProblem, peak_v: jax.Array, final_error: jax.Array, modal_tip: jax.Array) -> jax.Array:
     """Largest log-ratio of a pass criterion to its threshold (< 0: the plant passes) [-].
 
-    The criteria are ``tuning.Spec``'s defaults: every peak commanded voltage within its
-    limit, the joint inside the settling band (``settle_tol`` of the slew) at the horizon,
-    and every peak modal tip contribution below ``weights.pass_modal_tip_m``.
+    The criteria are those of ``tuning.Spec()``: every peak commanded voltage within its
+    limit, the joint inside the settling band at the horizon, and every peak modal tip
+    contribution below ``weights.pass_modal_tip_m`` (5 mm). The band is
+    ``weights.settle_tol`` of the slew (1 %, the band ``tuning.monte_carlo`` judges by;
+    change both together).
     """
     w = problem.weights
     limits = jnp.asarray(problem.limits, dtype=peak_v.dtype)
@@ -184,16 +186,53 @@ def aggregate(costs: jax.Array, risk: str = "mean", cvar_alpha: float = 0.9) -> 
     raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
 
 
+def evaluate_plant(problem: TuningProblem, risk: str = "mean"):
+    """``evaluate`` as a function of (gains, plant), guarded for the ``"pass"`` risk.
+
+    For ``risk="pass"`` a plant whose cost or soft failure is not finite (a loop that
+    diverged) counts as one failure with a derivative of zero: its tangents are masked
+    before they enter the simulation (a custom JVP, so forward and reverse mode both see
+    the mask), where masking the output alone would leave 0 * inf = NaN in the gradient.
+    It costs one more forward simulation per plant. The mean and CVaR keep such a plant's
+    NaN, which the tuner treats as a step to reject.
+    """
+
+    def plain(gains, plant):
+        return evaluate(problem, gains, plant)
+
+    if risk != "pass":
+        return plain
+
+    @jax.custom_jvp
+    def guarded(gains, plant):
+        return plain(gains, plant)
+
+    @guarded.defjvp
+    def _guarded_jvp(primals, tangents):
+        out = plain(*primals)
+        ok = jnp.isfinite(out["cost"]) & jnp.isfinite(out["soft_fail"])
+
+        def mask(t):
+            return jnp.where(ok, t, jnp.zeros_like(t)) if jnp.issubdtype(t.dtype, jnp.inexact) else t
+
+        _, out_dot = jax.jvp(plain, primals, jax.tree_util.tree_map(mask, tangents))
+        return out, out_dot
+
+    return guarded
+
+
 def evaluate_batch_plants(
     problem: TuningProblem, gains: jf.SMCGains, plants: jf.Model, risk: str = "mean", cvar_alpha: float = 0.9
 ) -> dict[str, Any]:
     """``evaluate`` over a batch of plants (a ``jf.Model`` with a leading batch axis).
 
-    ``cost`` is the risk measure of the per-plant costs; every other entry keeps the
+    ``cost`` is the risk measure of the per-plant costs (``"mean"``, ``"cvar"``) or their
+    soft failure rate (``"pass"``, see ``aggregate_plants``); every other entry keeps the
     plant axis first, except ``peak_voltage_V`` and ``settle_time_s``, which are the
     worst case over the batch, and ``feasible`` (all plants feasible).
     """
-    per_plant = jax.vmap(lambda p: evaluate(problem, gains, p))(plants)
+    one = evaluate_plant(problem, risk)
+    per_plant = jax.vmap(lambda p: one(gains, p))(plants)
     return aggregate_plants(per_plant, risk, cvar_alpha)
 
 

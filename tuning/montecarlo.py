@@ -51,7 +51,7 @@ from jax.sharding import PartitionSpec as P
 
 import jaxflex as jf
 
-from .cost import RISKS, aggregate_plants, evaluate
+from .cost import RISKS, aggregate_plants, evaluate_plant
 from .problem import TuningProblem, default_problem
 from .sampling import Samples, Uncertainty
 
@@ -108,7 +108,8 @@ class MonteCarloResult:
             (n, n_modes), ``final_error_m`` (n, n_outputs), ``diverged`` (n,),
             ``diverged_step`` (n,; the RK4 step it diverged at, -1 if not), ``passed`` (n,), ``index`` (n,),
             ``input_gain_error`` (n,; max |C A_p B_p G - I| of the sample's plant, see
-            ``input_gain_error``). Metrics of diverged samples are NaN, except the last.
+            ``input_gain_error``). Metrics of diverged samples are NaN, except
+            ``input_gain_error`` (a property of the plant).
         deviation: name -> the sampled deviations (``Samples.deviation``) as numpy arrays.
         summary: pass rate, failure counts, statistics, sensitivities and the settings
             (JSON-ready; ``summary["failures"]["diverged_indices"]`` lists the diverged samples).
@@ -784,8 +785,9 @@ def robust_evaluate(
     """``tuning.cost.evaluate`` over a batch of plants, aggregated, with bounded memory.
 
     Same keys and values as ``tuning.cost.evaluate_batch_plants`` (``cost`` is the mean or
-    CVaR_alpha of ``plant_costs``; ``peak_voltage_V``, ``settle_time_s``, ...
-    are worst cases; ``feasible`` means every plant), but the plants go through
+    CVaR_alpha of ``plant_costs``, or for ``risk="pass"`` the soft failure rate;
+    ``peak_voltage_V``, ``settle_time_s``, ... are worst cases; ``feasible`` means every
+    plant), but the plants go through
     ``lax.map`` in chunks of ``chunk_size`` (vmapped inside a chunk) and each chunk's
     closed loop is wrapped in ``jax.checkpoint``. Reverse mode then keeps only the chunk
     inputs during the forward pass and recomputes one chunk at a time in the backward pass:
@@ -808,7 +810,8 @@ def robust_evaluate(
     grouped = jax.tree_util.tree_map(lambda a: a.reshape(n_chunks, chunk, *a.shape[1:]), padded)
 
     def run_chunk(g, plants_c):
-        return jax.vmap(lambda p: evaluate(problem, g, p))(plants_c)
+        one = evaluate_plant(problem, risk)
+        return jax.vmap(lambda p: one(g, p))(plants_c)
 
     if checkpoint:
         run_chunk = jax.checkpoint(run_chunk)
@@ -827,7 +830,8 @@ def robust_cost(
     chunk_size: int = 8,
     checkpoint: bool = True,
 ) -> jax.Array:
-    """Mean or CVaR_alpha over ``plants`` of the tuning cost of ``gains`` (a scalar, [-]).
+    """Mean or CVaR_alpha over ``plants`` of the tuning cost of ``gains``, or their soft
+    failure rate for ``risk="pass"`` (a scalar, [-]).
 
     ``nominal`` is the tuning problem: the controller is designed on ``nominal.model`` and
     judged by ``nominal.weights``; ``plants`` is a ``jf.Model`` with a leading batch axis

@@ -186,6 +186,12 @@ def run(args: argparse.Namespace) -> int:
         else (args.noise_std[0] if len(args.noise_std) == 1 else args.noise_std),
     )
     uncertainty.validate(problem.model.n_states)
+    if (
+        args.screen is not None
+        and not any(v > 0 for v in uncertainty.relative.values())
+        and not (uncertainty.patch_shift_m > 0)
+    ):
+        raise ValueError("--screen: the uncertainty varies no parameter (every spread is 0)")
     spec = Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3)
     samples = sample(jax.random.key(args.seed), args.samples, uncertainty)
     result = monte_carlo(

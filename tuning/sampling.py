@@ -118,8 +118,11 @@ class Uncertainty:
         """
         if name not in PRESETS:
             raise ValueError(f"uncertainty preset must be one of {PRESETS}, got {name!r}")
-        if not (isinstance(scale, (int, float, np.floating, np.integer)) and math.isfinite(scale) and scale >= 0):
+        number = (int, float, np.floating, np.integer)
+        if isinstance(scale, bool) or not (isinstance(scale, number) and math.isfinite(scale) and scale >= 0):
             raise ValueError(f"uncertainty scale must be a finite number >= 0, got {scale!r}")
+        # Every named field is checked, a zero spread too (a typo must not pass as "off").
+        cls(relative=dict(spreads or {}), patch_shift_m=0.0).validate()
         if name == "default":
             relative, shift = dict(DEFAULT_RELATIVE), DEFAULT_PATCH_SHIFT_M
         elif name == "structural":
@@ -131,7 +134,12 @@ class Uncertainty:
         relative = {k: v for k, v in relative.items() if v != 0}
         shift = shift * scale if patch_shift_m is None else patch_shift_m
         out = cls(relative=relative, patch_shift_m=shift, **kwargs)
-        out.validate()
+        try:
+            out.validate()
+        except ValueError as exc:
+            if scale == 1.0:
+                raise
+            raise ValueError(f"{exc} (after scaling the {name!r} preset by scale = {scale:g})") from None
         return out
 
     def validate(self, n_states: int | None = None) -> None:

@@ -55,8 +55,10 @@ class GainSpace:
         return out
 
     def base_rates(self) -> np.ndarray:
-        """k/ε [1/s] per channel of the ε rule at the base gains."""
-        return np.asarray(self.base.k, dtype=float) / np.asarray(self.base_eps(), dtype=float)
+        """k/ε [1/s] per channel at the base gains: their own ε when ε is tuned (a tuning
+        run continued from tuned gains starts where they are), else the ε rule's."""
+        eps = self.base.eps if self.tune_eps else self.base_eps()
+        return np.asarray(self.base.k, dtype=float) / np.asarray(eps, dtype=float)
 
     def base_eps(self) -> np.ndarray:
         if self.problem.eps_rule == "fixed":
@@ -141,7 +143,10 @@ def gain_space(
     k0 = np.asarray(base.k, dtype=float)
     space = GainSpace(base, masks[0], masks[1], bool(tune_eps), np.zeros(0), np.zeros(0), problem)
     rates = space.base_rates()
-    if np.any(lam0 > rate_max) or (problem.switching != "sign" and np.any(rates > rate_max)):
+    # A relative 1e-9 of slack: gains tuned up to the bound come back with k/eps = bound
+    # up to round-off.
+    slack = rate_max * (1.0 + 1e-9)
+    if np.any(lam0 > slack) or (problem.switching != "sign" and np.any(rates > slack)):
         raise ValueError(
             f"initial gains are too fast for dt = {problem.dt:g} s: lambda = {lam0.tolist()} and k/eps = "
             f"{rates.tolist()} 1/s must stay <= {rate_max:.4g} 1/s (half RK4's limit {jf.RK4_STABILITY_LIMIT} / dt)"

@@ -11,8 +11,9 @@ with ``resume=True`` continues from that file, optimiser state included.
 
 For robust tuning pass ``plants``: a ``jf.Model`` with a leading batch axis (for example
 ``tuning.build_plants(tuning.sample(key, n).params)``). The cost is then the risk measure
-(``"mean"`` or ``"cvar"`` at level ``cvar_alpha``) of the per-plant costs, each plant
-simulated with the controller designed on the nominal model. The batch goes through
+(``"mean"`` or ``"cvar"`` at level ``cvar_alpha``) of the per-plant costs, or their soft
+failure rate (``"pass"``, ``tuning.cost.aggregate_plants``), each plant simulated with the
+controller designed on the nominal model. The batch goes through
 ``tuning.montecarlo.robust_evaluate``: plants in ``lax.map`` chunks of ``chunk_size``, each
 chunk's closed loop under ``jax.checkpoint``, so the reverse pass holds one chunk's
 trajectories at a time rather than every plant's.
@@ -286,6 +287,8 @@ def tune(
         raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
     if plants is not None and evaluate_fn is not None:
         raise ValueError("evaluate_fn cannot be combined with plants")
+    if plants is None and risk != "mean":
+        raise ValueError(f'risk={risk!r} aggregates over a batch of plants: pass plants= (or keep risk="mean")')
     if not isinstance(checkpoint_every, (int, np.integer)) or checkpoint_every < 1:
         raise ValueError(f"tuner.checkpoint_every must be a positive integer, got {checkpoint_every!r}")
     if resume and checkpoint_path is None:
