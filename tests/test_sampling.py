@@ -115,7 +115,7 @@ def test_presets_scale_and_override():
         Uncertainty.preset(spreads={"Q": 0.1})
     with pytest.raises(ValueError, match="unknown or fixed field 'Young'"):
         Uncertainty.preset(spreads={"Young": 0.0})  # a zero spread of a typo is still a typo
-    with pytest.raises(ValueError, match=r"relative\['xi'\] = 1.5 .* after scaling the 'default' preset by scale = 3"):
+    with pytest.raises(ValueError, match=r"relative\['xi'\] = 1.5 .*after scaling the 'default' preset by scale = 3"):
         Uncertainty.preset(scale=3.0)
     with pytest.raises(ValueError, match="scale must be a finite number"):
         Uncertainty.preset(scale=True)
