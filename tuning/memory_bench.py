@@ -21,6 +21,8 @@ import subprocess
 import sys
 import time
 
+from .montecarlo_cli import _positive_int
+
 _CHILD = r"""
 import json, resource, sys, time
 import jax
@@ -51,13 +53,6 @@ print("RESULT " + json.dumps({"rss_before_step_MiB": before, "peak_rss_MiB": rss
                               "grad_finite": bool(all(bool(jax.numpy.all(jax.numpy.isfinite(x)))
                                                       for x in jax.tree_util.tree_leaves(grad)))}))
 """
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
 
 
 def register(subparsers) -> None:
