@@ -353,6 +353,18 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
         assert (out / name).stat().st_size > 0
 
 
+def test_cli_tune_robust_default_risk_is_the_soft_failure_rate(tmp_path, capsys):
+    cfg = _write(tmp_path, "[problem]\nt_final = 0.3\n[tuner]\niterations = 1\n")
+    out = tmp_path / "robust"
+    args = ["tune", "--config", cfg, "--out", str(out), "--quiet", "--robust", "2", "--holdout", "2"]
+    assert main(args) == 0
+    assert "risk pass" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["robust"]["risk"] == "pass" and summary["robust"]["cvar_alpha"] is None
+    # Its training cost is a failure rate: between 0 and 1.
+    assert 0.0 <= summary["robust"]["final_training_cost"] <= 1.0
+
+
 def test_cli_tune_robust_options_are_checked(tmp_path, capsys):
     out = tmp_path / "x"
     assert main(["tune", "--out", str(out), "--risk", "cvar"]) == 2

@@ -4,11 +4,12 @@
 channel and writes ``DIR/summary.json``, ``DIR/history.json``, ``DIR/response.png``,
 ``DIR/cost_history.png`` and ``DIR/checkpoint.json``.
 
-``jaxflex tune --robust N [--seed S] [--risk cvar --cvar-alpha A] [--holdout M]`` first
-runs the nominal job, then tunes from its gains against N training plants drawn from
-``--uncertainty`` (``tuning.Uncertainty.preset``: default, structural or none, with
-``--scale``, ``--spread NAME=VALUE`` and ``--patch-shift-mm``) with key ``S`` (saturated plants, the memory-lean
-``tuning.montecarlo.robust_evaluate`` cost), and runs the start, nominal-tuned and
+``jaxflex tune --robust N [--seed S] [--risk pass|mean|cvar [--cvar-alpha A]] [--holdout M]``
+first runs the nominal job, then tunes from its gains against N training plants drawn
+from ``--uncertainty`` (``tuning.Uncertainty.preset``: default, structural or none, with
+``--scale``, ``--spread NAME=VALUE`` and ``--patch-shift-mm``) with key ``S`` (saturated
+plants, the memory-lean ``tuning.montecarlo.robust_evaluate`` cost; default risk ``pass``,
+the soft failure rate), and runs the start, nominal-tuned and
 robust-tuned gains on M saturated held-out plants drawn with another key (``--holdout-seed``,
 default S + 1). ``summary.json`` then also holds ``robust``, ``nominal_tuned`` and
 ``holdout``.
@@ -107,7 +108,7 @@ def _check_robust_args(args: argparse.Namespace) -> None:
     if args.resume:
         raise ValueError("--resume is not supported with --robust (two runs share the folder)")
     if args.cvar_alpha is not None:
-        if (args.risk or "mean") != "cvar":
+        if args.risk != "cvar":
             raise ValueError("--cvar-alpha needs --risk cvar")
         if not (0.0 <= args.cvar_alpha < 1.0):
             raise ValueError(f"--cvar-alpha must lie in [0, 1), got {args.cvar_alpha:g}")
@@ -224,7 +225,8 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     problem = nominal_problem.replace(saturate=True)
     init = initial_gains(cfg, nominal_problem)
     out = pathlib.Path(args.out)
-    risk = args.risk or "mean"
+    # The held-out comparison is by pass rate, so the default risk is its soft version.
+    risk = args.risk or "pass"
     alpha = 0.9 if args.cvar_alpha is None else args.cvar_alpha
     chunk = args.chunk_size or 8
     n_holdout = 256 if args.holdout is None else args.holdout
@@ -476,7 +478,7 @@ def register(subparsers) -> None:
     r.add_argument(
         "--risk",
         choices=("mean", "cvar", "pass"),
-        help="risk over the training plants: mean (default), cvar or pass (the soft failure rate)",
+        help="risk over the training plants: pass (the soft failure rate, default), mean or cvar",
     )
     r.add_argument("--cvar-alpha", type=float, help="CVaR level in [0, 1) with --risk cvar (default 0.9)")
     r.add_argument("--holdout", type=_positive_int, help="held-out plants for the comparison (default 256)")
