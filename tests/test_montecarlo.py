@@ -208,6 +208,13 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert "holds no gains" in capsys.readouterr().err
     assert main(["montecarlo", "--samples", "4", "--out", str(tmp_path), "--dt", "-1"]) == 2
     assert "--dt" in capsys.readouterr().err
+    # Refused before the study runs: nothing is written.
+    none = tmp_path / "none"
+    assert main(["montecarlo", "--samples", "4", "--out", str(none), "--uncertainty", "none", "--screen", "2"]) == 2
+    assert "--screen: the uncertainty varies no parameter" in capsys.readouterr().err
+    assert not none.exists()
+    assert main(["montecarlo", "--samples", "4", "--out", str(none), "--spread", "xi=2"]) == 2
+    assert "relative['xi'] = 2 must lie in [0, 1)" in capsys.readouterr().err
 
 
 def _motor_part(problem):
