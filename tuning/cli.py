@@ -94,12 +94,8 @@ def _check_robust_args(args: argparse.Namespace) -> None:
     """Refuse robust-tuning options that make no sense, before any computation."""
     robust_only = {"--risk": args.risk, "--cvar-alpha": args.cvar_alpha, "--holdout": args.holdout,
                    "--holdout-seed": args.holdout_seed, "--chunk-size": args.chunk_size}  # fmt: skip
-    uncertainty_defaults = {"--uncertainty": "default", "--scale": 1.0, "--spread": [], "--patch-shift-mm": None,
-                            "--kind": "uniform"}  # fmt: skip
-    for name, default in uncertainty_defaults.items():
-        value = getattr(args, name[2:].replace("-", "_"))
-        if value != default:
-            robust_only[name] = value
+    for name in ("--uncertainty", "--scale", "--spread", "--patch-shift-mm", "--kind"):
+        robust_only[name] = getattr(args, name[2:].replace("-", "_"))  # None unless given
     if args.robust is None:
         given = [name for name, v in robust_only.items() if v is not None]
         if given:
@@ -133,12 +129,7 @@ def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncerta
             "n_pass": res.summary["n_pass"],
             "diverged": f["diverged"],
             "over_voltage": f["voltage"],
-            "over_any_voltage": int(
-                np.sum(
-                    ~res.per_sample["diverged"]
-                    & np.any(res.per_sample["peak_voltage_V"] > problem.limits[None, :], axis=1)
-                )
-            ),
+            "over_any_voltage": f["any_voltage"],
             "not_settled": f["not_settled"],
             "modal_tip": f["modal_tip"],
             "peak_voltage_p95_V": [res.summary["stats"][f"peak_voltage_{c}_V"]["p95"] for c in _inputs(problem)],
@@ -281,7 +272,7 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
             "risk": risk,
             "cvar_alpha": alpha if risk == "cvar" else None,
             "chunk_size": chunk,
-            "uncertainty": {"preset": args.uncertainty, **uncertainty.to_dict()},
+            "uncertainty": {"preset": args.uncertainty or "default", **uncertainty.to_dict()},
             "saturate": True,
             "start": "nominal-tuned",
             "nominal_saturate": bool(nominal_problem.saturate),
@@ -409,14 +400,9 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
 
 def _space_kwargs(cfg: dict) -> dict:
-    t = cfg["tuner"]
-    return {
-        "free_lam": t["free_lam"],
-        "free_k": t["free_k"],
-        "tune_eps": t["tune_eps"],
-        "lam_bounds": (t["lam_min"], t["lam_max"]),
-        "k_span": t["k_span"],
-    }
+    """The ``tuning.gain_space`` keywords among the tuner's."""
+    kwargs = tuner_kwargs(cfg)
+    return {k: kwargs[k] for k in ("free_lam", "free_k", "tune_eps", "lam_bounds", "k_span")}
 
 
 def _gains_at(res, index: int) -> jf.SMCGains:

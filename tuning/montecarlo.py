@@ -543,6 +543,16 @@ def monte_carlo(
     return MonteCarloResult(per_sample=per_sample, deviation=deviation, summary=summary, nominal=nominal)
 
 
+def screen_sources(uncertainty: Uncertainty, what: str = "screen") -> list[tuple[str, float]]:
+    """The sources ``screen`` varies one at a time: (field, spread), then ("patch_shift_m", m)."""
+    sources = [(name, float(v)) for name, v in uncertainty.relative.items() if v > 0]
+    if uncertainty.patch_shift_m > 0:
+        sources.append(("patch_shift_m", float(uncertainty.patch_shift_m)))
+    if not sources:
+        raise ValueError(f"{what}: the uncertainty varies no parameter (every spread is 0)")
+    return sources
+
+
 def screen(
     gains: jf.SMCGains,
     key: jax.Array,
@@ -577,28 +587,21 @@ def screen(
 
     uncertainty = Uncertainty() if uncertainty is None else uncertainty
     uncertainty.validate()
-    sources = [(name, float(v)) for name, v in uncertainty.relative.items() if v > 0]
-    if uncertainty.patch_shift_m > 0:
-        sources.append(("patch_shift_m", float(uncertainty.patch_shift_m)))
-    if not sources:
-        raise ValueError("screen: the uncertainty varies no parameter (every spread is 0)")
+    sources = screen_sources(uncertainty)
     bar = None
     if progress:
         bar = jf.io.Progress(len(sources) + 1, "screen", stream=None if progress is True else progress)
 
     def row(source: str, spread: float | None, unc: Uncertainty) -> dict[str, Any]:
         res = monte_carlo(gains, sample(key, n, unc), problem, uncertainty=unc, progress=False, **kwargs)
-        ps, f = res.per_sample, res.summary["failures"]
-        over = int(
-            np.sum(~ps["diverged"] & np.any(ps["peak_voltage_V"] > np.asarray(res.summary["u_limit_V"]), axis=1))
-        )
+        f = res.summary["failures"]
         gain = res.summary["stats"]["input_gain_error"]
         out = {
             "source": source,
             "spread": spread,
             "pass_rate": res.pass_rate,
             "diverged": f["diverged"],
-            "over_voltage": over,
+            "over_voltage": f["any_voltage"],
             "not_settled": f["not_settled"],
             "input_gain_error_p50": gain["p50"],
             "input_gain_error_worst": gain["worst"],
@@ -740,6 +743,7 @@ def summarize(
             "diverged": int((~ok).sum()),
             "diverged_indices": diverged_idx.tolist(),
             "voltage": {f"input{j}": int((ok & over[:, j]).sum()) for j in range(limits.size)},
+            "any_voltage": int((ok & np.any(over, axis=1)).sum()),
             "not_settled": int((ok & ~settled).sum()),
             "settle_time": int((ok & settled & (per_sample["settle_time_s"] > settle_max)).sum()),
             "modal_tip": int((ok & modal_bad).sum()),

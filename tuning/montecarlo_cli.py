@@ -80,38 +80,41 @@ def add_uncertainty_args(parser) -> None:
     g.add_argument(
         "--uncertainty",
         choices=("default", "structural", "none"),
-        default="default",
-        help="preset: default (E, rho 5%%, J_m 10%%, B_m 20%%, k_m 5%%, xi 50%%, d31 10%%, E_c 5%%, patches 1 mm), "
-        "structural (only E, rho, J_m, B_m, xi; actuators calibrated) or none",
+        help="preset (default: default): default (E, rho 5%%, J_m 10%%, B_m 20%%, k_m 5%%, xi 50%%, d31 10%%, "
+        "E_c 5%%, patches 1 mm), structural (only E, rho, J_m, B_m, xi; actuators calibrated) or none",
     )
-    g.add_argument("--scale", type=float, default=1.0, help="multiply every spread of the preset by this factor")
+    g.add_argument("--scale", type=float, help="multiply every spread of the preset by this factor (default 1)")
     g.add_argument(
         "--spread",
         action="append",
-        default=[],
         metavar="NAME=VALUE",
         help="relative spread of one LinkParams field, after --scale (repeatable; 0 removes it), e.g. d31=0.02",
     )
     g.add_argument("--patch-shift-mm", type=float, default=None, help="spread of the patch positions [mm]")
-    g.add_argument("--kind", choices=("uniform", "normal"), default="uniform", help="distribution of the spreads")
+    g.add_argument("--kind", choices=("uniform", "normal"), help="distribution of the spreads (default uniform)")
 
 
 def uncertainty_from_args(args: argparse.Namespace, **kwargs: Any):
-    """The ``tuning.Uncertainty`` that ``add_uncertainty_args``' options describe."""
+    """The ``tuning.Uncertainty`` that ``add_uncertainty_args``' options describe.
+
+    Options not given are ``None`` (so that ``jaxflex tune`` can tell them apart) and take
+    their defaults here: the default preset, scale 1, no overrides, uniform spreads.
+    """
     from .sampling import Uncertainty, parse_spread
 
-    if not math.isfinite(args.scale) or args.scale < 0:
-        raise ValueError(f"--scale must be a finite number >= 0, got {args.scale}")
+    scale = 1.0 if args.scale is None else args.scale
+    if not math.isfinite(scale) or scale < 0:
+        raise ValueError(f"--scale must be a finite number >= 0, got {scale}")
     shift = args.patch_shift_mm
     if shift is not None and (not math.isfinite(shift) or shift < 0):
         raise ValueError(f"--patch-shift-mm must be a finite number >= 0, got {shift}")
-    spreads = dict(parse_spread(text) for text in args.spread)
+    spreads = dict(parse_spread(text) for text in args.spread or [])
     return Uncertainty.preset(
-        args.uncertainty,
-        scale=args.scale,
+        args.uncertainty or "default",
+        scale=scale,
         spreads=spreads,
         patch_shift_m=None if shift is None else shift * 1e-3,
-        kind=args.kind,
+        kind=args.kind or "uniform",
         **kwargs,
     )
 
@@ -162,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
 
     import jaxflex as jf
 
-    from .montecarlo import Spec, monte_carlo, screen
+    from .montecarlo import Spec, monte_carlo, screen, screen_sources
     from .problem import default_problem
     from .sampling import sample
 
@@ -186,12 +189,8 @@ def run(args: argparse.Namespace) -> int:
         else (args.noise_std[0] if len(args.noise_std) == 1 else args.noise_std),
     )
     uncertainty.validate(problem.model.n_states)
-    if (
-        args.screen is not None
-        and not any(v > 0 for v in uncertainty.relative.values())
-        and not (uncertainty.patch_shift_m > 0)
-    ):
-        raise ValueError("--screen: the uncertainty varies no parameter (every spread is 0)")
+    if args.screen is not None:
+        screen_sources(uncertainty, what="--screen")  # refuse before the study runs
     spec = Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3)
     samples = sample(jax.random.key(args.seed), args.samples, uncertainty)
     result = monte_carlo(
