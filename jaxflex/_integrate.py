@@ -1,14 +1,20 @@
-"""Closed-loop simulation: fixed-step RK4 in ``lax.scan`` (paper §5, DESIGN.md item 12).
+"""The closed loop: one fixed-step RK4 integrator in ``lax.scan`` for every controller
+(paper §5; README, Model notes 12).
 
-The controller (decoupling + SMC) is continuous-time and is evaluated at every RK4
-stage. The controller sees the state through the nominal model it was built on; the
-state itself evolves with the plant's matrices, which may differ (Monte Carlo):
+The controller is continuous-time and is evaluated at every RK4 stage, at that stage's
+time, on the measured state (the plant's state plus the step's sensor noise). It was
+built on the nominal model; the state evolves with the plant's matrices, which may
+differ (Monte Carlo):
 
-    u = F x + G v(x),   u_applied = clip(u, -u_limit, u_limit),   x' = A_p x + B_p u_applied
+    u = controller(t, x + n, reference),   x' = A_p x + B_p clip(u, -u_limit, u_limit) + b_w
+
+with b_w = [0; M_p^-1 w] for a generalised disturbance force w on q = [theta, a].
 
 Explicit RK4 is stable while dt * |mu| stays below about 2.78 for every eigenvalue mu of
-the linearised closed loop; a smoothed switch adds a rate k/eps per channel. Outside of
-tracing, ``simulate`` refuses a step size beyond that limit and says which one to use.
+the linearised closed loop. The linearisation is ``jax.jacfwd`` of the closed-loop
+right-hand side at rest with zero tracking error (where a smoothed switch has its
+steepest slope), so one check serves every controller: outside of tracing, ``simulate``
+refuses a step size beyond that limit and says which one to use.
 """
 
 from __future__ import annotations
@@ -20,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._controller import SWITCHING, SMCGains, control_law
-from ._decoupling import Decoupling
 from ._model import Model
+from ._recorders import Recorder, Store
 from ._validation import check_positive, check_shape, fmt, is_concrete
+from .references import Reference, Setpoint, as_reference
 
 RK4_STABILITY_LIMIT = 2.78
 """Largest dt * |mu| jaxflex accepts (RK4's real-axis stability boundary is 2.785)."""
@@ -31,260 +37,313 @@ RK4_STABILITY_LIMIT = 2.78
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class Trajectory:
-    """A simulated closed-loop response, stored every ``save_every`` steps.
+class SensorNoise:
+    """White measurement noise on the state the controller sees, held over each RK4 step.
+
+    Step i's noise is ``std * normal(fold_in(key, i))``, so it depends on the key and the
+    step alone (not on the batch or the device count).
 
     Attributes:
-        t: times [s], shape (n_saved,).
-        x: plant states [theta, a, theta', a'], shape (n_saved, n_states).
-        y: plant outputs [L theta (m), phi_i(L) a_i (m)], shape (n_saved, n_outputs).
-        u: commanded voltages [u_m, u_p^1, ...] [V], shape (n_saved, n_inputs).
-        u_applied: voltages after the ``u_limit`` saturation [V].
-        s: sliding surfaces [output unit / s], shape (n_saved, n_outputs).
+        key_data: ``jax.random.key_data`` of the noise's PRNG key (uint32).
+        std: standard deviation per state [theta (rad), a_i (m), theta' (rad/s), a_i' (m/s)],
+            shape (n_states,).
     """
 
-    t: jax.Array
-    x: jax.Array
-    y: jax.Array
-    u: jax.Array
-    u_applied: jax.Array
-    s: jax.Array
+    key_data: jax.Array
+    std: jax.Array
+
+    @classmethod
+    def create(cls, key: jax.Array, std: Any) -> SensorNoise:
+        data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+        return cls(key_data=jnp.asarray(data), std=jnp.asarray(std))
+
+    def at(self, i: jax.Array, shape: tuple[int, ...], dtype: Any) -> jax.Array:
+        key = jax.random.wrap_key_data(self.key_data)
+        return self.std * jax.random.normal(jax.random.fold_in(key, i), shape, dtype)
 
 
-def _matvec(m, x):
-    # A plain dot: under vmap it becomes one (n, k) x (k, B) matrix product per stage, which
-    # is 5-9x faster per trajectory-step at B >= 128 than a multiply-and-reduce (that one is
-    # ~20% faster for a single unbatched trajectory, but batches are what sweeps and Monte
-    # Carlo run).
-    return m @ x
+@dataclasses.dataclass(frozen=True)
+class _Loop:
+    """The integrator's view of a run, handed to the recorder."""
+
+    plant_C: jax.Array
+    reference: Reference
+    dt: jax.Array
+    n_steps: int
+    x0: jax.Array
+    u_limit: jax.Array
+    command: Any
 
 
-def _controller(ctrl, gains, y_ref, switching, x):
-    """(u, s) of the decoupled SMC at state x, seen through the nominal model."""
-    P, G = ctrl  # P = [C; C A; F] of the nominal model, G = D^-1
-    n = G.shape[0]
-    z = _matvec(P, x)
-    e, e_dot, fx = z[:n] - y_ref, z[n : 2 * n], z[2 * n :]
-    v, s = control_law(gains, e, e_dot, switching)
-    return fx + _matvec(G, v), s
+def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, *, n_steps, record, unroll):
+    A_p, B_p = plant.A, plant.B
+    dtype = x0.dtype
 
+    def measured(i, x):
+        return x if noise is None else x + noise.at(i, x.shape, dtype)
 
-def _run(ctrl, plant_ab, plant_c, gains, y_ref, x0, u_limit, dt, *, n_steps, save_every, switching, unroll):
-    A_p, B_p = plant_ab
+    def command(i, x):
+        return controller(i.astype(dtype) * dt, measured(i, x), reference)
 
-    def rhs(x):
-        u, _ = _controller(ctrl, gains, y_ref, switching, x)
-        return _matvec(A_p, x) + _matvec(B_p, jnp.clip(u, -u_limit, u_limit))
+    def rhs(t, x, nz):
+        u, _ = controller(t, x if nz is None else x + nz, reference)
+        # Plain dots: under vmap each becomes one (n, k) x (k, B) matrix product per stage.
+        xdot = A_p @ x + B_p @ jnp.clip(u, -u_limit, u_limit)
+        return (xdot if b_w is None else xdot + b_w), u
 
-    def rk4(x):
-        k1 = rhs(x)
-        k2 = rhs(x + 0.5 * dt * k1)
-        k3 = rhs(x + 0.5 * dt * k2)
-        k4 = rhs(x + dt * k3)
-        return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    def rk4(i, x):
+        t = i.astype(dtype) * dt
+        nz = None if noise is None else noise.at(i, x.shape, dtype)
+        k1, u = rhs(t, x, nz)
+        k2, _ = rhs(t + 0.5 * dt, x + 0.5 * dt * k1, nz)
+        k3, _ = rhs(t + 0.5 * dt, x + 0.5 * dt * k2, nz)
+        k4, _ = rhs(t + dt, x + dt * k3, nz)
+        return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), u
 
-    def step(x, _):
-        x = rk4(x)
-        return x, x
+    loop = _Loop(plant.C, reference, dt, n_steps, x0, u_limit, command)
 
-    if save_every == 1:  # one flat loop: a nested scan of length 1 costs ~2x per step
-        _, xs = jax.lax.scan(step, x0, None, length=n_steps, unroll=unroll)
+    def step(carry, i):
+        x, rc = carry
+        x_new, u = rk4(i, x)
+        return (x_new, record.update(loop, rc, i, x, x_new, u)), None
+
+    carry0 = (x0, record.init(loop))
+    steps = jnp.arange(n_steps, dtype=jnp.int32)
+    every = record.every
+    if every is None:
+        (x, rc), _ = jax.lax.scan(step, carry0, steps, unroll=unroll)
+        emitted = None
+    elif every == 1:  # one flat loop: a nested scan of length 1 costs ~2x per step
+
+        def flat(carry, i):
+            carry, _ = step(carry, i)
+            return carry, record.emit(loop, carry[1], carry[0])
+
+        (x, rc), emitted = jax.lax.scan(flat, carry0, steps, unroll=unroll)
     else:
 
-        def block(x, _):
-            x, _ = jax.lax.scan(lambda x, _: (rk4(x), None), x, None, length=save_every, unroll=unroll)
-            return x, x
+        def block(carry, idx):
+            carry, _ = jax.lax.scan(step, carry, idx, unroll=unroll)
+            return carry, record.emit(loop, carry[1], carry[0])
 
-        _, xs = jax.lax.scan(block, x0, None, length=n_steps // save_every)
-    xs = jnp.concatenate([x0[None, :], xs], axis=0)
-    u, s = jax.vmap(lambda x: _controller(ctrl, gains, y_ref, switching, x))(xs)
-    t = jnp.arange(xs.shape[0], dtype=xs.dtype) * (dt * save_every)
-    y = xs @ plant_c.T
-    return Trajectory(t=t, x=xs, y=y, u=u, u_applied=jnp.clip(u, -u_limit[None, :], u_limit[None, :]), s=s)
+        (x, rc), emitted = jax.lax.scan(block, carry0, steps.reshape(n_steps // every, every))
+    return record.finish(loop, rc, x, emitted)
 
 
-_run_jit = jax.jit(_run, static_argnames=("n_steps", "save_every", "switching", "unroll"))
+_run_jit = jax.jit(_run, static_argnames=("n_steps", "record", "unroll"))
 
 
-def closed_loop_jacobian(
-    model: Model, decoupling: Decoupling, gains: SMCGains, switching: str = "tanh", plant: Model | None = None
-) -> jax.Array:
-    """Jacobian of the closed-loop right-hand side at s = 0 (without saturation).
+def _zero_reference(plant: Model, dtype: Any) -> Setpoint:
+    return Setpoint(jnp.zeros(plant.n_outputs, dtype))
 
-    sigma'(0) = 1 for ``tanh``, ``sat`` and ``smooth``, so each channel adds the rate k/eps;
-    for ``sign`` the switching term is left out (it has no finite slope).
+
+def _closed_loop_rhs(plant, controller, x):
+    u, _ = controller(jnp.zeros((), x.dtype), x, _zero_reference(plant, x.dtype))
+    return plant.A @ x + plant.B @ u
+
+
+@jax.jit
+def _jacobian(plant, controller):
+    x = jnp.zeros(plant.A.shape[-1], jnp.result_type(plant.A))
+    return jax.jacfwd(lambda z: _closed_loop_rhs(plant, controller, z))(x)
+
+
+def closed_loop_jacobian(plant: Model, controller: Any) -> jax.Array:
+    """Jacobian [1/s] of the closed-loop right-hand side x -> A x + B u(0, x, 0) at rest,
+    with zero tracking error and without saturation (``jax.jacfwd``).
+
+    For the sliding mode laws this is where a smoothed switch has its steepest slope
+    (sigma'(0) = 1 for ``tanh``, ``sat`` and ``smooth``: each channel adds the rate k/eps);
+    ``sign`` has no finite slope and contributes nothing.
     """
-    plant = model if plant is None else plant
-    C, CA = model.C, model.C @ model.A
-    lam = gains.lam[:, None]
-    dv_dx = -lam * CA
-    if switching != "sign":
-        dv_dx = dv_dx - (gains.k / gains.eps)[:, None] * (lam * C + CA)
-    return plant.A + plant.B @ (decoupling.F + decoupling.G @ dv_dx)
+    return _jacobian(plant, controller)
 
 
-def max_stable_dt(
-    model: Model,
-    decoupling: Decoupling,
-    gains: SMCGains,
-    switching: str = "tanh",
-    plant: Model | None = None,
-    u_limit: Any = None,
-) -> float:
-    """Largest RK4 step [s] that ``simulate`` accepts for these gains (concrete values only).
-
-    The bound is RK4_STABILITY_LIMIT / max|mu| over the eigenvalues mu of the linearised
-    closed loop, the rates lambda_i and k_i/eps_i, and, when a finite ``u_limit`` can
-    saturate the inputs, the eigenvalues of the open-loop plant (which then take over).
-    """
-    plant = model if plant is None else plant
-    jac = np.asarray(closed_loop_jacobian(model, decoupling, gains, switching, plant), dtype=float)
-    rates = [np.max(np.abs(np.linalg.eigvals(jac)))]
+def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool) -> tuple[float, float]:
+    """(fastest closed-loop rate, fastest open-loop rate or 0) [1/s]."""
+    jac = jax.vmap(_jacobian, in_axes=(None, 0))(plant, controller) if batch else _jacobian(plant, controller)
+    jac = np.asarray(jac, dtype=float)
+    if not np.all(np.isfinite(jac)):
+        raise ValueError("the linearised closed loop is not finite: check the controller's gains and the plant")
+    closed = float(np.max(np.abs(np.linalg.eigvals(jac))))
+    open_loop = 0.0
     if u_limit is not None and np.any(np.isfinite(np.asarray(u_limit, dtype=float))):
-        rates.append(np.max(np.abs(np.linalg.eigvals(np.asarray(plant.A, dtype=float)))))
-    lam = np.asarray(gains.lam, dtype=float)
-    rates.append(lam.max())
-    if switching != "sign":
-        rates.append(np.max(np.asarray(gains.k, dtype=float) / np.asarray(gains.eps, dtype=float)))
-    return float(RK4_STABILITY_LIMIT / max(rates))
+        open_loop = float(np.max(np.abs(np.linalg.eigvals(np.asarray(plant.A, dtype=float)))))
+    return closed, open_loop
 
 
-def _check_step_size(model, decoupling, gains, switching, plant, dt, u_limit):
-    limit = max_stable_dt(model, decoupling, gains, switching, plant, u_limit)
+def max_stable_dt(plant: Model, controller: Any, u_limit: Any = None, *, batch: bool = False) -> float:
+    """Largest RK4 step [s] that ``simulate`` accepts for ``controller`` on ``plant``.
+
+    The bound is RK4_STABILITY_LIMIT / max|mu| over the eigenvalues mu of
+    ``closed_loop_jacobian`` and, when a finite ``u_limit`` can saturate the inputs, over
+    those of the open-loop plant (which then take over). ``batch=True`` takes a controller
+    with a leading batch axis on its leaves and returns the bound of the fastest one.
+    Needs concrete values (not under ``jit``).
+    """
+    if not is_concrete(plant, controller):
+        raise ValueError("max_stable_dt needs concrete values: call it outside jit/vmap/grad")
+    closed, open_loop = _rates(plant, controller, u_limit, batch)
+    return float(RK4_STABILITY_LIMIT / max(closed, open_loop, 1e-300))
+
+
+def check_step_size(plant: Model, controller: Any, dt: float, u_limit: Any = None, *, batch: bool = False) -> None:
+    """Raise ``ValueError`` naming the fastest rate and the largest accepted dt if RK4 at
+    ``dt`` would be unstable for ``controller`` on ``plant`` (concrete values only)."""
+    closed, open_loop = _rates(plant, controller, u_limit, batch)
+    fastest = max(closed, open_loop, 1e-300)
+    limit = RK4_STABILITY_LIMIT / fastest
     if dt <= limit * (1 + 1e-12):
         return
-    fastest = RK4_STABILITY_LIMIT / limit
-    reason = f"the fastest closed-loop rate is {fastest:.4g} 1/s"
-    remedy = "a larger gains.eps or smaller gains"
-    if u_limit is not None and np.any(np.isfinite(np.asarray(u_limit, dtype=float))):
-        open_loop = np.max(np.abs(np.linalg.eigvals(np.asarray(plant.A, dtype=float))))
-        if open_loop >= 0.999 * fastest:
-            reason = (
-                f"the open-loop plant's fastest mode is {open_loop:.4g} rad/s, which governs while u_limit "
-                "saturates the inputs"
-            )
-            remedy = "no u_limit"
-    if switching != "sign":
-        rate = np.asarray(gains.k, dtype=float) / np.asarray(gains.eps, dtype=float)
-        i = int(np.argmax(rate))
-        if rate[i] >= 0.999 * fastest:
-            reason = (
-                f"channel {i} switches at the rate k/eps = {fmt(gains.k[i])}/{fmt(gains.eps[i])} = {rate[i]:.4g} 1/s, "
-                f"so k*dt/eps = {rate[i] * dt:.3g}"
-            )
-            remedy = "a larger gains.eps"
+    reason = f"the fastest rate of the linearised closed loop is {fastest:.4g} 1/s"
+    remedy = "gains that make the loop slower"
+    if open_loop >= 0.999 * fastest:
+        reason = (
+            f"the open-loop plant's fastest mode is {open_loop:.4g} rad/s, which governs while u_limit "
+            "saturates the inputs"
+        )
+        remedy = "no u_limit"
+    elif not batch:
+        named = controller.rates() if hasattr(controller, "rates") else {}
+        if named:
+            name, rate = max(named.items(), key=lambda kv: kv[1])
+            if rate >= 0.999 * fastest:
+                reason = f"{name} = {rate:.4g} 1/s, so dt times that rate is {rate * dt:.3g}"
+                remedy = "a larger gains.eps"
     raise ValueError(
         f"dt = {dt:g} s is beyond RK4's stability limit: {reason}, and dt times that rate must stay "
         f"below {RK4_STABILITY_LIMIT}. Use dt <= {limit:.4g} s (or {remedy})."
     )
 
 
-def simulate(
-    model: Model,
-    decoupling: Decoupling,
-    gains: SMCGains,
-    y_ref: Any,
-    *,
-    t_final: float,
-    dt: float,
-    switching: str = "tanh",
-    x0: Any = None,
-    plant: Model | None = None,
-    u_limit: Any = None,
-    save_every: int = 1,
-    unroll: int = 1,
-) -> Trajectory:
-    """Simulate the decoupled SMC closed loop with fixed-step RK4.
+def _as_limit(u_limit: Any, n_in: int, dtype: Any) -> jax.Array:
+    if u_limit is None:
+        return jnp.full(n_in, jnp.inf, dtype)
+    if np.ndim(u_limit) == 0:
+        u_limit = jnp.broadcast_to(jnp.asarray(u_limit, dtype=dtype), (n_in,))
+    u_limit = jnp.asarray(u_limit, dtype=dtype)
+    check_shape("u_limit", u_limit, (n_in,))
+    return u_limit
 
-    Args:
-        model: the nominal model the controller is built on.
-        decoupling: ``decouple(model)``.
-        gains: ``SMCGains`` with one entry per channel.
-        y_ref: constant set-point in output units, shape (n_outputs,): [L * theta_d (m of tip
-            arc), modal tip displacements (m)] (DESIGN.md item 10).
-        t_final: horizon [s], a multiple of ``dt`` (static: it sets the number of steps).
-        dt: RK4 step [s].
-        switching: ``"sign"`` (the paper), ``"tanh"`` (default), ``"sat"`` or ``"smooth"``.
-        x0: initial state [theta, a, theta', a'] (default: at rest, zero).
-        plant: the true plant, when it differs from ``model`` (same sizes).
-        u_limit: saturation of the applied voltages [V], scalar or per input (default: none).
-        save_every: store every n-th step; must divide the number of steps.
-        unroll: steps per scan iteration handed to ``lax.scan`` (a performance knob).
 
-    Returns:
-        A ``Trajectory`` with ``1 + t_final / (dt * save_every)`` samples, t = 0 first.
-
-    Works under ``jit``, ``vmap`` (over gains, y_ref, x0, plant, u_limit) and ``grad``
-    (with respect to them and, through ``build_model``, to the physical parameters).
-
-    Example:
-        >>> model = build_model(LinkParams.paper())
-        >>> traj = simulate(model, decouple(model), SMCGains.paper(),
-        ...                 jnp.array([1.1 * jnp.pi / 4, 0.0, 0.0]), t_final=2.0, dt=1e-4)
-    """
-    if switching not in SWITCHING:
-        raise ValueError(f"switching must be one of {SWITCHING}, got {switching!r}")
-    if any(d != 1 for d in decoupling.relative_degree):
-        raise ValueError(
-            f"the sliding surfaces s = lambda e + e' need relative degree 1 on every output, "
-            f"got {decoupling.relative_degree}"
-        )
+def _steps(t_final: Any, dt: Any) -> int:
     for name, value in (("t_final", t_final), ("dt", dt)):
         if isinstance(value, jax.core.Tracer):
             raise ValueError(f"{name} must be a concrete float (it fixes the number of steps), not a traced value")
+        if value is None or isinstance(value, (str, bytes)) or np.ndim(value) != 0:
+            raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
         check_positive(name, value)
-    t_final, dt = float(t_final), float(dt)
-    ratio = t_final / dt
+    ratio = float(t_final) / float(dt)
     n_steps = round(ratio)
     if n_steps < 1 or abs(ratio - n_steps) > 1e-6 * max(1.0, ratio):
-        raise ValueError(f"t_final = {t_final:g} s must be a positive multiple of dt = {dt:g} s (ratio {ratio:.6g})")
-    if not isinstance(save_every, (int, np.integer)) or save_every < 1 or n_steps % save_every:
-        raise ValueError(f"save_every must be a positive integer dividing the {n_steps} steps, got {save_every!r}")
+        raise ValueError(
+            f"t_final = {float(t_final):g} s must be a positive multiple of dt = {float(dt):g} s (ratio {ratio:.6g})"
+        )
+    return n_steps
+
+
+def simulate(
+    plant: Model,
+    controller: Any,
+    reference: Any,
+    *,
+    t_final: float,
+    dt: float,
+    x0: Any = None,
+    u_limit: Any = None,
+    disturbance: Any = None,
+    noise: SensorNoise | None = None,
+    record: Recorder | None = None,
+    save_every: int | None = None,
+    unroll: int = 1,
+) -> Any:
+    """Simulate ``controller`` on ``plant`` tracking ``reference`` with fixed-step RK4.
+
+    Args:
+        plant: the true plant (a ``Model``); the controller holds the nominal model it was
+            built on, which may differ.
+        controller: a ``jaxflex.Controller`` (``DecoupledSMC.build(model, gains)``, ...).
+        reference: a ``jaxflex.Reference``, or an array: a set-point per output [m]
+            ([L theta_d (tip arc), modal tip displacements]; README, Model notes 10).
+        t_final: horizon [s], a multiple of ``dt`` (static: it sets the number of steps).
+        dt: RK4 step [s].
+        x0: initial state [theta, a, theta', a'] (default: at rest, zero).
+        u_limit: saturation of the applied voltages [V], scalar or per input (default: none).
+        disturbance: constant generalised force on q = [theta, a_i] [N m, N], shape
+            (1 + n_modes,) (default: none).
+        noise: ``SensorNoise`` on the measured state (default: none).
+        record: what to keep: ``Store(every)`` (default ``Store(1)``: a ``Trajectory``) or
+            ``RunningMetrics(tol, explode_m)`` (``Metrics``, no stored response).
+        save_every: shorthand for ``record=Store(save_every)``.
+        unroll: steps per scan iteration handed to ``lax.scan`` (a performance knob).
+
+    Returns:
+        What ``record`` returns: by default a ``Trajectory`` with ``1 + t_final / (dt * every)``
+        samples, t = 0 first.
+
+    Works under ``jit``, ``vmap`` (over the controller's and the reference's leaves, x0,
+    plant, u_limit, disturbance, noise) and ``grad``. Outside of tracing the inputs are
+    checked first, including RK4's step-size limit (``max_stable_dt``).
+
+    Example:
+        >>> model = build_model(LinkParams.paper())
+        >>> ctrl = DecoupledSMC.build(model, SMCGains.paper())
+        >>> traj = simulate(model, ctrl, jnp.array([1.1 * jnp.pi / 4, 0.0, 0.0]), t_final=2.0, dt=1e-4)
+    """
+    n_steps = _steps(t_final, dt)
+    if record is not None and save_every is not None:
+        raise ValueError("give record= or save_every=, not both")
+    if record is None:
+        record = Store(1 if save_every is None else save_every)
+    if isinstance(record, Store) and isinstance(record.every, np.integer):
+        record = Store(int(record.every))
+    if not isinstance(record, Recorder):
+        raise TypeError(f"record must be a jaxflex recorder (Store, RunningMetrics), got {type(record).__name__}")
+    record.check(n_steps)
     if not isinstance(unroll, (int, np.integer)) or unroll < 1:
         raise ValueError(f"unroll must be a positive integer, got {unroll!r}")
+    if not isinstance(plant, Model):
+        raise TypeError(f"plant must be a jaxflex.Model (build_model), got {type(plant).__name__}")
+    if not callable(controller):
+        raise TypeError(f"controller must be a jaxflex.Controller, got {type(controller).__name__}")
 
-    plant = model if plant is None else plant
-    n_out, n_in, n_x = model.n_outputs, model.n_inputs, model.n_states
-    for name, other in (("plant.A", plant.A.shape), ("plant.B", plant.B.shape)):
-        ref = model.A.shape if name == "plant.A" else model.B.shape
-        if other != ref:
-            raise ValueError(f"{name} must have the nominal model's shape {ref}, got {other}")
-    check_shape("decoupling.F", decoupling.F, (n_in, n_x))
-    gains.validate(n_out)
-    dtype = jnp.result_type(model.A)
-    y_ref = jnp.asarray(y_ref, dtype=dtype)
-    check_shape("y_ref", y_ref, (n_out,))
+    n_out, n_in, n_x = plant.n_outputs, plant.n_inputs, plant.n_states
+    dtype = jnp.result_type(plant.A)
+    reference = as_reference(reference, dtype)
+    if isinstance(reference, Setpoint):
+        check_shape("y_ref", reference.y, (n_out,))
+    if hasattr(controller, "validate"):
+        controller.validate(plant)
+    reference.validate(n_out)
     x0 = jnp.zeros(n_x, dtype) if x0 is None else jnp.asarray(x0, dtype=dtype)
     check_shape("x0", x0, (n_x,))
-    if u_limit is None:
-        u_limit = jnp.full(n_in, jnp.inf, dtype)
-    else:
-        u_limit = jnp.broadcast_to(jnp.asarray(u_limit, dtype=dtype), (n_in,)) if np.ndim(u_limit) == 0 else u_limit
-        u_limit = jnp.asarray(u_limit, dtype=dtype)
-        check_shape("u_limit", u_limit, (n_in,))
-    if is_concrete(y_ref, x0, u_limit):
-        for name, value in (("y_ref", y_ref), ("x0", x0)):
-            if not np.all(np.isfinite(np.asarray(value))):
-                raise ValueError(f"{name} must be finite, got {fmt(value)}")
+    u_limit = _as_limit(u_limit, n_in, dtype)
+    b_w = None
+    if disturbance is not None:
+        w = jnp.asarray(disturbance, dtype=dtype)
+        check_shape("disturbance", w, (n_x // 2,))
+        b_w = jnp.concatenate([jnp.zeros(n_x // 2, dtype), jnp.linalg.solve(plant.M, w)])
+    if noise is not None:
+        check_shape("noise.std", noise.std, (n_x,))
+    if is_concrete(x0, u_limit):
+        if not np.all(np.isfinite(np.asarray(x0))):
+            raise ValueError(f"x0 must be finite, got {fmt(x0)}")
         check_positive("u_limit", np.where(np.isinf(np.asarray(u_limit)), 1.0, np.asarray(u_limit)))
-    if is_concrete(model, decoupling, gains, plant):
-        if not np.all(np.isfinite(np.asarray(plant.A))) or not np.all(np.isfinite(np.asarray(decoupling.F))):
-            raise ValueError("the model or the decoupling holds non-finite values: check the parameters")
-        _check_step_size(model, decoupling, gains, switching, plant, dt, u_limit)
+    if is_concrete(plant, controller):
+        if not np.all(np.isfinite(np.asarray(plant.A))) or not np.all(np.isfinite(np.asarray(plant.B))):
+            raise ValueError("the plant holds non-finite values: check the parameters")
+        check_step_size(plant, controller, float(dt), u_limit)
 
-    gains = jax.tree_util.tree_map(lambda g: jnp.asarray(g, dtype=dtype), gains)
-    ctrl = (jnp.concatenate([model.C, model.C @ model.A, decoupling.F], axis=0), decoupling.G)
     return _run_jit(
-        ctrl,
-        (plant.A, plant.B),
-        plant.C,
-        gains,
-        y_ref,
+        plant,
+        controller,
+        reference,
         x0,
         u_limit,
         jnp.asarray(dt, dtype=dtype),
+        b_w,
+        noise,
         n_steps=n_steps,
-        save_every=int(save_every),
-        switching=switching,
+        record=record,
         unroll=int(unroll),
     )

@@ -1,17 +1,56 @@
-"""Performance measures of a ``Trajectory`` (pure JAX: jittable, vmappable).
+"""Performance measures of a closed-loop response and the pass criteria (pure JAX).
 
-These are the numbers every report of jaxflex quotes: peak commanded voltage per
-input, settle time of the joint, reaching time of a sliding surface, peak modal tip
-contribution and final error. They are measured on the stored samples, so their
-resolution is ``dt * save_every``.
+``Metrics`` is the one record every report of jaxflex quotes: peak commanded voltage per
+input, joint settle time, peak modal tip contribution, final error and the step at which
+the loop diverged. ``trajectory_metrics`` measures it on a stored ``Trajectory``
+(resolution ``dt * every``); ``jaxflex.RunningMetrics`` measures the same quantities in
+the integrator's carry at every step, without storing the response. ``Spec`` holds the
+pass criteria, shared by the tuning cost (its smooth pass margin) and Monte Carlo (its
+pass/fail count).
+
+The joint error is measured against the reference, e(t) = y_1(t) - r_1(t), and the
+settling band is ``tol`` times the slew |r_1(T) - y_1(0)| (the joint move asked for).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ._integrate import Trajectory
+from ._trajectory import Trajectory
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Metrics:
+    """Scalar measures of one closed-loop response (a batch has a leading axis on every field).
+
+    Attributes:
+        peak_voltage_V: max_t |u_i(t)| of the commanded voltages [V], shape (n_inputs,).
+        settle_time_s: last time [s] the joint is outside the settling band (0: never;
+            ``inf``: still outside at the horizon).
+        max_modal_tip_m: max_t |phi_i(L) a_i(t)|, the peak modal contributions to the tip
+            [m], shape (n_modes,).
+        final_error_m: y(T) - r(T) per output [m], shape (n_outputs,).
+        diverged_step: the RK4 step at which the state or an output became non-finite or
+            exceeded ``explode_m`` (-1: it did not), int32.
+    """
+
+    peak_voltage_V: jax.Array
+    settle_time_s: jax.Array
+    max_modal_tip_m: jax.Array
+    final_error_m: jax.Array
+    diverged_step: jax.Array
+
+    @property
+    def diverged(self) -> jax.Array:
+        return self.diverged_step >= 0
 
 
 def peak_voltage(traj: Trajectory) -> jax.Array:
@@ -24,27 +63,35 @@ def max_modal_tip(traj: Trajectory) -> jax.Array:
     return jnp.max(jnp.abs(traj.y[..., 1:]), axis=-2)
 
 
-def final_error(traj: Trajectory, y_ref: jax.Array) -> jax.Array:
-    """y(t_final) - y_ref per output, in output units (m)."""
-    return traj.y[..., -1, :] - y_ref
+def final_error(traj: Trajectory) -> jax.Array:
+    """y(t_final) - r(t_final) per output, in output units (m)."""
+    return traj.y[..., -1, :] - traj.r[..., -1, :]
 
 
-def settle_time(t: jax.Array, y: jax.Array, target: jax.Array, tol: float = 0.01) -> jax.Array:
-    """Last time [s] at which ``y`` is outside ``tol * |target|`` of ``target``.
+def slew(traj: Trajectory) -> jax.Array:
+    """The joint move asked for, r_1(T) - y_1(0) [m of tip arc]."""
+    return traj.r[..., -1, 0] - traj.y[..., 0, 0]
 
-    0 if ``y`` never leaves the band; ``inf`` if it is still outside at the last sample
-    (the response did not settle within the horizon). ``y`` has shape (n_samples,).
+
+def settle_time(t: jax.Array, y: jax.Array, target: jax.Array, tol: float = 0.01, scale: Any = None) -> jax.Array:
+    """Last time [s] at which ``y`` is outside ``tol * |scale|`` of ``target``.
+
+    ``target`` is a constant or one value per sample (a moving reference); ``scale``
+    defaults to ``target``. 0 if ``y`` never leaves the band; ``inf`` if it is still
+    outside at the last sample (it did not settle within the horizon). ``y`` has shape
+    (n_samples,).
     """
-    outside = jnp.abs(y - target) > tol * jnp.abs(target)
+    scale = target if scale is None else scale
+    outside = jnp.abs(y - target) > tol * jnp.abs(scale)
     idx = jnp.arange(y.shape[-1])
     last = jnp.max(jnp.where(outside, idx, -1))
     t_last = t[jnp.clip(last, 0, y.shape[-1] - 1)]
     return jnp.where(last < 0, 0.0, jnp.where(last == y.shape[-1] - 1, jnp.inf, t_last))
 
 
-def joint_settle_time(traj: Trajectory, y_ref: jax.Array, tol: float = 0.01) -> jax.Array:
-    """Settle time [s] of the joint output y_1 = L theta within ``tol`` of its set-point."""
-    return settle_time(traj.t, traj.y[:, 0], y_ref[0], tol)
+def joint_settle_time(traj: Trajectory, tol: float = 0.01) -> jax.Array:
+    """Settle time [s] of the joint: last time |y_1 - r_1(t)| > tol * |slew|."""
+    return settle_time(traj.t, traj.y[:, 0], traj.r[:, 0], tol, slew(traj))
 
 
 def reaching_time(t: jax.Array, s: jax.Array, band: jax.Array) -> jax.Array:
@@ -56,3 +103,92 @@ def reaching_time(t: jax.Array, s: jax.Array, band: jax.Array) -> jax.Array:
     inside = jnp.abs(s) <= band
     first = jnp.argmax(inside)
     return jnp.where(jnp.any(inside), t[first], jnp.inf)
+
+
+def trajectory_metrics(traj: Trajectory, tol: float = 0.01, explode_m: float = math.inf, every: int = 1) -> Metrics:
+    """``Metrics`` of a stored trajectory (``every``: steps per stored sample, for ``diverged_step``)."""
+    finite = jnp.all(jnp.isfinite(traj.x), axis=-1) & jnp.all(jnp.isfinite(traj.u), axis=-1)
+    bad = ~finite | jnp.any(jnp.abs(traj.y) > explode_m, axis=-1)
+    diverged_step = jnp.where(jnp.any(bad), jnp.argmax(bad) * every, -1).astype(jnp.int32)
+    return Metrics(
+        peak_voltage_V=peak_voltage(traj),
+        settle_time_s=joint_settle_time(traj, tol),
+        max_modal_tip_m=max_modal_tip(traj),
+        final_error_m=final_error(traj),
+        diverged_step=diverged_step,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """What a closed-loop response must achieve to pass.
+
+    Attributes:
+        u_limit_V: limit of each commanded voltage [V] per input [motor, pzt1, ...]
+            (``None``: the problem's limits, by default motor 10 V, PZT 200 V).
+        settle_time_s: latest allowed joint settle time [s] (``None``: settled within the
+            horizon, i.e. inside the band at the end and from some time on).
+        max_modal_tip_m: largest allowed peak modal tip contribution |phi_i(L) a_i| [m],
+            every mode (default 5 mm).
+        settle_tol: the settling band, a fraction of the slew (0.01 = 1 %).
+    """
+
+    u_limit_V: Sequence[float] | None = None
+    settle_time_s: float | None = None
+    max_modal_tip_m: float = 5e-3
+    settle_tol: float = 0.01
+
+    def resolved(self, u_limit: Any, t_final: float) -> Spec:
+        """This spec with ``u_limit_V`` filled in from ``u_limit`` (per input) and checked."""
+        n_in = int(np.size(u_limit))
+        limits = u_limit if self.u_limit_V is None else self.u_limit_V
+        limits = np.broadcast_to(np.asarray(limits, dtype=float), (n_in,))
+        if not np.all(np.isfinite(limits)) or np.any(limits <= 0):
+            raise ValueError(f"Spec.u_limit_V must be finite and > 0 per input, got {limits.tolist()}")
+        if self.settle_time_s is not None and not (0 < self.settle_time_s <= t_final):
+            raise ValueError(f"Spec.settle_time_s = {self.settle_time_s!r} must lie in (0, t_final = {t_final:g}] s")
+        if not (math.isfinite(self.max_modal_tip_m) and self.max_modal_tip_m > 0):
+            raise ValueError(f"Spec.max_modal_tip_m must be finite and > 0, got {self.max_modal_tip_m!r}")
+        if not (0 < self.settle_tol <= 0.5):
+            raise ValueError(f"Spec.settle_tol must lie in (0, 0.5], got {self.settle_tol!r}")
+        return dataclasses.replace(self, u_limit_V=tuple(float(v) for v in limits))
+
+    def settle_max(self, t_final: float) -> float:
+        return t_final if self.settle_time_s is None else float(self.settle_time_s)
+
+    def passed(self, m: Metrics, t_final: float) -> jax.Array:
+        """True where a response passes (works on batches; a diverged response fails)."""
+        limits = jnp.asarray(self.u_limit_V, dtype=m.peak_voltage_V.dtype)
+        ok = ~m.diverged
+        ok &= jnp.all(m.peak_voltage_V <= limits, axis=-1)
+        ok &= jnp.isfinite(m.settle_time_s) & (m.settle_time_s <= self.settle_max(t_final))
+        ok &= jnp.all(m.max_modal_tip_m <= self.max_modal_tip_m, axis=-1)
+        return ok
+
+    def margin(self, m: Metrics, slew: Any) -> jax.Array:
+        """Largest log-ratio of a criterion to its threshold (< 0: passes) [-], smooth in the response.
+
+        The criteria: every peak commanded voltage within its limit, the joint inside the
+        settling band at the horizon (|e_1(T)| <= settle_tol |slew|), every peak modal tip
+        contribution below ``max_modal_tip_m``.
+        """
+        dtype = m.peak_voltage_V.dtype
+        limits = jnp.asarray(self.u_limit_V, dtype=dtype)
+        tiny = jnp.finfo(dtype).tiny
+        margins = jnp.concatenate(
+            [
+                jnp.log(jnp.maximum(m.peak_voltage_V, tiny) / limits),
+                jnp.log(jnp.maximum(jnp.abs(m.final_error_m[..., :1]), tiny) / (self.settle_tol * jnp.abs(slew))),
+                jnp.log(jnp.maximum(m.max_modal_tip_m, tiny) / self.max_modal_tip_m),
+            ],
+            axis=-1,
+        )
+        return jnp.max(margins, axis=-1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "u_limit_V": None if self.u_limit_V is None else list(self.u_limit_V),
+            "settle_time_s": self.settle_time_s,
+            "max_modal_tip_m": self.max_modal_tip_m,
+            "settle_tol": self.settle_tol,
+        }

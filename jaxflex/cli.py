@@ -1,8 +1,11 @@
 """The ``jaxflex`` command line.
 
 Each subcommand lives in its own module exposing ``register(subparsers)``, which adds
-a parser whose ``func(args) -> int`` runs it. Input errors (``ValueError``) are printed
-as one line and exit with code 2, before any long computation.
+a parser whose ``func(args) -> int`` runs it. The core's commands (``model``,
+``reproduce``) are listed here; packages built on jaxflex add theirs through the entry
+point group ``jaxflex.commands`` (``tuning`` and ``benchmarks`` do, in ``pyproject.toml``),
+so the core never imports them. Input errors (``ValueError``) are printed as one line and
+exit with code 2, before any long computation.
 """
 
 from __future__ import annotations
@@ -14,15 +17,17 @@ import sys
 
 import numpy as np
 
-# Modules that register subcommands, in the order they are listed by --help.
-SUBCOMMAND_MODULES = [
-    "jaxflex.cli",
-    "jaxflex.reproduce",
-    "tuning.cli",
-    "tuning.bench",
-    "tuning.montecarlo_cli",
-    "tuning.memory_bench",
-]
+# The core's own subcommands, listed first by --help.
+SUBCOMMAND_MODULES = ["jaxflex.cli", "jaxflex.reproduce"]
+# Entry point group through which other packages register theirs.
+ENTRY_POINT_GROUP = "jaxflex.commands"
+
+
+def _plugin_registrars() -> list:
+    """``register`` functions of the installed ``jaxflex.commands`` entry points, by name."""
+    from importlib.metadata import entry_points
+
+    return [ep.load() for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda ep: ep.name)]
 
 
 def _model_report(n_elements: int, n_modes: int, cross: bool) -> dict:
@@ -105,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    for register in _plugin_registrars():
+        register(sub)
     return parser
 
 

@@ -1,24 +1,20 @@
 """Differentiable tuning cost of a closed-loop response (pure JAX).
 
 Every term is dimensionless, so that the weights of ``CostWeights`` compare like with like.
-With e(t) = (y_1(t) - y_ref,1) / slew the joint error relative to the slew, T the horizon,
-u_i the commanded voltages and U_i their limits:
+With e(t) = (y_1(t) - r_1(t)) / slew the joint tracking error relative to the slew, T the
+horizon, u_i the commanded voltages and U_i their limits:
 
     settle    = (1/T) ∫ σ( ln(|e| / tol) / width ) dt          soft settle time / horizon
     track     = (1/T) ∫ e² dt
-    vibration = (1/T) ∫ Σ_i ((y_i - y_ref,i) / vib_scale)² dt    modal tip contributions
+    vibration = (1/T) ∫ Σ_i ((y_i - r_i) / vib_scale)² dt      modal tip contributions
     voltage   = Σ_i h_i²,   h_i = max(0, ln( max_t |u_i| / ((1 - margin) U_i) ))
     effort    = (1/T) ∫ mean_i (u_i / U_i)² dt
     chatter   = mean_i TV(u_i) / (2 U_i)                          full-limit swings
 
-For robust tuning the per-plant costs are aggregated by a risk measure (``aggregate``); the
-``"pass"`` risk instead uses each plant's pass margin (``pass_margin``), the largest of
-
-    ln(max_t |u_i| / U_i)            every commanded voltage within its limit
-    ln(|e(T)| / tol)                 the joint inside the settling band at the horizon
-    ln(max_t |y_i| / pass_modal_tip) every modal tip contribution below the threshold
-
-(negative: the plant passes, with that much margin in log units), and minimises the soft
+tol is the problem's ``spec.settle_tol``. For robust tuning the per-plant costs are
+aggregated by a risk measure (``aggregate``); the ``"pass"`` risk instead uses each plant's
+pass margin (``jf.Spec.margin``: the largest of ln(max_t |u_i| / U_i), ln(|e(T)| / tol) and
+ln(max_t |y_i| / max_modal_tip), negative when the plant passes), and minimises the soft
 failure rate mean σ(margin / pass_temperature).
 
 σ is the logistic function. For an exponentially settling error the soft indicator is
@@ -31,6 +27,7 @@ hinge has no kink).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -41,6 +38,49 @@ import jaxflex as jf
 from .problem import TuningProblem
 
 RISKS = ("mean", "cvar", "pass")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CostTerms:
+    """The dimensionless cost terms of one response (see the module docstring)."""
+
+    settle: jax.Array
+    track: jax.Array
+    vibration: jax.Array
+    voltage: jax.Array
+    effort: jax.Array
+    chatter: jax.Array
+
+    def as_dict(self) -> dict[str, jax.Array]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """Cost and measures of a controller on one plant, or aggregated over a batch of plants.
+
+    Attributes:
+        cost: total cost [-] (for a batch: the risk measure over the plants).
+        terms: ``CostTerms`` (for a batch: their means over the plants).
+        metrics: ``jf.Metrics`` of the response (for a batch: worst cases over the plants;
+            ``final_error_m`` as the largest |error|).
+        pass_margin: ``jf.Spec.margin`` [-] (< 0: passes; batch: the worst).
+        soft_fail: σ(pass_margin / pass_temperature) [-] (batch: the mean).
+        soft_settle_s: the soft settle time [s] (batch: the worst).
+        feasible: every commanded voltage within its limit (batch: on every plant).
+        plant_costs: the per-plant costs of a batch (``None`` for one plant).
+    """
+
+    cost: jax.Array
+    terms: CostTerms
+    metrics: jf.Metrics
+    pass_margin: jax.Array
+    soft_fail: jax.Array
+    soft_settle_s: jax.Array
+    feasible: jax.Array
+    plant_costs: jax.Array | None = None
 
 
 def voltage_penalty(u: jax.Array, u_limit: jax.Array, margin: float = 0.0) -> jax.Array:
@@ -76,96 +116,70 @@ def _time_mean(x: jax.Array) -> jax.Array:
     return (jnp.sum(x, axis=0) - 0.5 * (x[0] + x[-1])) / (x.shape[0] - 1)
 
 
-def cost_terms(problem: TuningProblem, traj: jf.Trajectory) -> dict[str, jax.Array]:
+def cost_terms(problem: TuningProblem, traj: jf.Trajectory) -> CostTerms:
     """The dimensionless cost terms of a trajectory (see the module docstring)."""
     w = problem.weights
-    y_ref = jnp.asarray(problem.y_ref, dtype=traj.y.dtype)
     limits = jnp.asarray(problem.limits, dtype=traj.u.dtype)
-    e_rel = (traj.y[:, 0] - y_ref[0]) / problem.slew
-    modal = (traj.y[:, 1:] - y_ref[None, 1:]) / w.vib_scale_m
+    slew = jf.slew(traj)  # traced: the reference's leaves may be tuned
+    e_rel = (traj.y[:, 0] - traj.r[:, 0]) / slew
+    modal = (traj.y[:, 1:] - traj.r[:, 1:]) / w.vib_scale_m
     u_rel = traj.u / limits[None, :]
     du = jnp.diff(traj.u, axis=0) / limits[None, :]
-    return {
-        "settle": soft_settle_time(traj.t, e_rel, w.settle_tol, w.settle_width) / problem.t_final,
-        "track": _time_mean(e_rel**2),
-        "vibration": _time_mean(jnp.sum(modal**2, axis=-1)),
-        "voltage": voltage_penalty(traj.u, limits, w.voltage_margin),
-        "effort": _time_mean(jnp.mean(u_rel**2, axis=-1)),
-        "chatter": jnp.mean(jnp.sum(jnp.sqrt(du**2 + 1e-24), axis=0)) / 2.0,
-    }
+    return CostTerms(
+        settle=soft_settle_time(traj.t, e_rel, problem.spec.settle_tol, w.settle_width) / problem.t_final,
+        track=_time_mean(e_rel**2),
+        vibration=_time_mean(jnp.sum(modal**2, axis=-1)),
+        voltage=voltage_penalty(traj.u, limits, w.voltage_margin),
+        effort=_time_mean(jnp.mean(u_rel**2, axis=-1)),
+        chatter=jnp.mean(jnp.sum(jnp.sqrt(du**2 + 1e-24), axis=0)) / 2.0,
+    )
 
 
-def total_cost(problem: TuningProblem, terms: dict[str, jax.Array]) -> jax.Array:
+def total_cost(problem: TuningProblem, terms: CostTerms) -> jax.Array:
     """Σ weight · term over the terms of ``cost_terms``."""
     w = problem.weights
-    return sum(getattr(w, name) * value for name, value in terms.items())
+    return sum(getattr(w, name) * value for name, value in terms.as_dict().items())
 
 
-def simulate_gains(problem: TuningProblem, gains: jf.SMCGains, plant: jf.Model | None = None) -> jf.Trajectory:
-    """The closed-loop response of ``gains`` on ``plant`` (default: the nominal model)."""
+def simulate_response(
+    problem: TuningProblem, controller: Any = None, plant: jf.Model | None = None, reference: Any = None
+) -> jf.Trajectory:
+    """The closed-loop response of ``controller`` (default: the problem's) on ``plant``
+    (default: the nominal model), tracking ``reference`` (default: the problem's)."""
     return jf.simulate(
-        problem.model,
-        problem.decoupling,
-        gains,
-        problem.y_ref,
+        problem.model if plant is None else plant,
+        problem.controller if controller is None else controller,
+        problem.reference if reference is None else reference,
         t_final=float(problem.t_final),
         dt=float(problem.dt),
-        switching=problem.switching,
-        plant=plant,
         u_limit=problem.limits if problem.saturate else None,
     )
 
 
-def pass_margin(problem: TuningProblem, peak_v: jax.Array, final_error: jax.Array, modal_tip: jax.Array) -> jax.Array:
-    """Largest log-ratio of a pass criterion to its threshold (< 0: the plant passes) [-].
+def evaluate(
+    problem: TuningProblem, controller: Any = None, plant: jf.Model | None = None, reference: Any = None
+) -> Evaluation:
+    """Cost, its terms and the metrics of a controller on one plant (pure JAX).
 
-    The criteria are those of ``tuning.Spec()``: every peak commanded voltage within its
-    limit, the joint inside the settling band at the horizon, and every peak modal tip
-    contribution below ``weights.pass_modal_tip_m`` (5 mm). The band is
-    ``weights.settle_tol`` of the slew (1 %, the band ``tuning.monte_carlo`` judges by;
-    change both together).
+    ``controller``, ``plant`` and ``reference`` default to the problem's. The settle time
+    of ``metrics`` is the last time outside ``spec.settle_tol`` of the slew (``inf`` if it
+    never settled); ``feasible`` means every commanded voltage within its limit.
     """
-    w = problem.weights
-    limits = jnp.asarray(problem.limits, dtype=peak_v.dtype)
-    tiny = jnp.finfo(peak_v.dtype).tiny
-    margins = jnp.concatenate(
-        [
-            jnp.log(jnp.maximum(peak_v, tiny) / limits),
-            jnp.log(jnp.maximum(jnp.abs(final_error[:1]), tiny) / (w.settle_tol * abs(problem.slew))),
-            jnp.log(jnp.maximum(modal_tip, tiny) / w.pass_modal_tip_m),
-        ]
-    )
-    return jnp.max(margins)
-
-
-def evaluate(problem: TuningProblem, gains: jf.SMCGains, plant: jf.Model | None = None) -> dict[str, jax.Array]:
-    """Cost, its terms and the report metrics of one gain set on one plant (pure JAX).
-
-    Returns a dict with ``cost`` (-), ``terms`` (dict), ``pass_margin`` and ``soft_fail``
-    (``pass_margin``; σ(margin / pass_temperature)), ``peak_voltage_V`` (n_inputs,),
-    ``settle_time_s`` (last time outside 1% of the slew, ``inf`` if never settled),
-    ``soft_settle_s``, ``max_modal_tip_m`` (n_modes,), ``final_error`` (n_outputs, m) and
-    ``feasible`` (every commanded voltage within its limit).
-    """
-    traj = simulate_gains(problem, gains, plant)
+    traj = simulate_response(problem, controller, plant, reference)
     terms = cost_terms(problem, traj)
-    y_ref = jnp.asarray(problem.y_ref, dtype=traj.y.dtype)
-    peak = jf.peak_voltage(traj)
-    final = jf.final_error(traj, y_ref)
-    modal = jf.max_modal_tip(traj)
-    margin = pass_margin(problem, peak, final, modal)
-    return {
-        "pass_margin": margin,
-        "soft_fail": jax.nn.sigmoid(margin / problem.weights.pass_temperature),
-        "cost": total_cost(problem, terms),
-        "terms": terms,
-        "peak_voltage_V": peak,
-        "settle_time_s": jf.settle_time(traj.t, traj.y[:, 0], y_ref[0], problem.weights.settle_tol),
-        "soft_settle_s": terms["settle"] * problem.t_final,
-        "max_modal_tip_m": modal,
-        "final_error": final,
-        "feasible": jnp.all(peak <= jnp.asarray(problem.limits, dtype=peak.dtype)),
-    }
+    metrics = jf.trajectory_metrics(traj, problem.spec.settle_tol)
+    spec = problem.resolved_spec
+    margin = spec.margin(metrics, jf.slew(traj))
+    limits = jnp.asarray(problem.limits, dtype=metrics.peak_voltage_V.dtype)
+    return Evaluation(
+        cost=total_cost(problem, terms),
+        terms=terms,
+        metrics=metrics,
+        pass_margin=margin,
+        soft_fail=jax.nn.sigmoid(margin / problem.weights.pass_temperature),
+        soft_settle_s=terms.settle * problem.t_final,
+        feasible=jnp.all(metrics.peak_voltage_V <= limits),
+    )
 
 
 def aggregate(costs: jax.Array, risk: str = "mean", cvar_alpha: float = 0.9) -> jax.Array:
@@ -187,7 +201,7 @@ def aggregate(costs: jax.Array, risk: str = "mean", cvar_alpha: float = 0.9) -> 
 
 
 def evaluate_plant(problem: TuningProblem, risk: str = "mean"):
-    """``evaluate`` as a function of (gains, plant), guarded for the ``"pass"`` risk.
+    """``evaluate`` as a function of (controller, reference, plant), guarded for ``risk="pass"``.
 
     For ``risk="pass"`` a plant whose cost or soft failure is not finite (a loop that
     diverged) counts as one failure with a derivative of zero: its tangents are masked
@@ -197,20 +211,20 @@ def evaluate_plant(problem: TuningProblem, risk: str = "mean"):
     NaN, which the tuner treats as a step to reject.
     """
 
-    def plain(gains, plant):
-        return evaluate(problem, gains, plant)
+    def plain(controller, reference, plant):
+        return evaluate(problem, controller, plant, reference)
 
     if risk != "pass":
         return plain
 
     @jax.custom_jvp
-    def guarded(gains, plant):
-        return plain(gains, plant)
+    def guarded(controller, reference, plant):
+        return plain(controller, reference, plant)
 
     @guarded.defjvp
     def _guarded_jvp(primals, tangents):
         out = plain(*primals)
-        ok = jnp.isfinite(out["cost"]) & jnp.isfinite(out["soft_fail"])
+        ok = jnp.isfinite(out.cost) & jnp.isfinite(out.soft_fail)
 
         def mask(t):
             return jnp.where(ok, t, jnp.zeros_like(t)) if jnp.issubdtype(t.dtype, jnp.inexact) else t
@@ -222,39 +236,48 @@ def evaluate_plant(problem: TuningProblem, risk: str = "mean"):
 
 
 def evaluate_batch_plants(
-    problem: TuningProblem, gains: jf.SMCGains, plants: jf.Model, risk: str = "mean", cvar_alpha: float = 0.9
-) -> dict[str, Any]:
-    """``evaluate`` over a batch of plants (a ``jf.Model`` with a leading batch axis).
-
-    ``cost`` is the risk measure of the per-plant costs (``"mean"``, ``"cvar"``) or their
-    soft failure rate (``"pass"``, see ``aggregate_plants``); every other entry keeps the
-    plant axis first, except ``peak_voltage_V`` and ``settle_time_s``, which are the
-    worst case over the batch, and ``feasible`` (all plants feasible).
-    """
+    problem: TuningProblem,
+    controller: Any,
+    plants: jf.Model,
+    risk: str = "mean",
+    cvar_alpha: float = 0.9,
+    reference: Any = None,
+) -> Evaluation:
+    """``evaluate`` over a batch of plants (a ``jf.Model`` with a leading batch axis), aggregated
+    by ``aggregate_plants`` (one ``vmap``; ``tuning.robust_evaluate`` bounds the memory)."""
+    controller = problem.controller if controller is None else controller
+    reference = problem.reference if reference is None else reference
     one = evaluate_plant(problem, risk)
-    per_plant = jax.vmap(lambda p: one(gains, p))(plants)
+    per_plant = jax.vmap(lambda p: one(controller, reference, p))(plants)
     return aggregate_plants(per_plant, risk, cvar_alpha)
 
 
-def aggregate_plants(per_plant: dict[str, Any], risk: str = "mean", cvar_alpha: float = 0.9) -> dict[str, Any]:
-    """Combine per-plant ``evaluate`` results (leading plant axis) into one batch result.
+def aggregate_plants(per_plant: Evaluation, risk: str = "mean", cvar_alpha: float = 0.9) -> Evaluation:
+    """Combine per-plant ``Evaluation``s (leading plant axis) into one batch ``Evaluation``.
 
     ``cost`` is the risk measure of the plants' costs (``aggregate``) or, for ``risk="pass"``,
-    the mean of their ``soft_fail`` indicators; ``plant_costs`` keeps the costs, ``terms``
-    are means, and the metrics are worst cases over the batch.
+    the mean of their ``soft_fail`` indicators (a non-finite one counts as failed);
+    ``plant_costs`` keeps the costs, ``terms`` are means, and the metrics worst cases.
     """
-    out = dict(per_plant)
-    out["plant_costs"] = per_plant["cost"]
     if risk == "pass":
-        # The soft failure rate; a non-finite indicator (a diverged plant) counts as failed.
-        out["cost"] = jnp.mean(jnp.where(jnp.isfinite(per_plant["soft_fail"]), per_plant["soft_fail"], 1.0))
+        cost = jnp.mean(jnp.where(jnp.isfinite(per_plant.soft_fail), per_plant.soft_fail, 1.0))
     else:
-        out["cost"] = aggregate(per_plant["cost"], risk, cvar_alpha)
-    out["terms"] = {k: jnp.mean(v) for k, v in per_plant["terms"].items()}
-    out["peak_voltage_V"] = jnp.max(per_plant["peak_voltage_V"], axis=0)
-    out["settle_time_s"] = jnp.max(per_plant["settle_time_s"])
-    out["soft_settle_s"] = jnp.max(per_plant["soft_settle_s"])
-    out["max_modal_tip_m"] = jnp.max(per_plant["max_modal_tip_m"], axis=0)
-    out["final_error"] = jnp.max(jnp.abs(per_plant["final_error"]), axis=0)
-    out["feasible"] = jnp.all(per_plant["feasible"])
-    return out
+        cost = aggregate(per_plant.cost, risk, cvar_alpha)
+    m = per_plant.metrics
+    worst = jf.Metrics(
+        peak_voltage_V=jnp.max(m.peak_voltage_V, axis=0),
+        settle_time_s=jnp.max(m.settle_time_s),
+        max_modal_tip_m=jnp.max(m.max_modal_tip_m, axis=0),
+        final_error_m=jnp.max(jnp.abs(m.final_error_m), axis=0),
+        diverged_step=jnp.max(m.diverged_step),
+    )
+    return Evaluation(
+        cost=cost,
+        terms=jax.tree_util.tree_map(jnp.mean, per_plant.terms),
+        metrics=worst,
+        pass_margin=jnp.max(per_plant.pass_margin),
+        soft_fail=jnp.mean(per_plant.soft_fail),
+        soft_settle_s=jnp.max(per_plant.soft_settle_s),
+        feasible=jnp.all(per_plant.feasible),
+        plant_costs=per_plant.cost,
+    )

@@ -1,13 +1,14 @@
-"""First-order sliding mode control of the decoupled channels (paper §4, DESIGN.md item 11).
+"""First-order sliding mode control law of one or more channels (paper §4; README, Model notes 11).
 
-Per channel, with the tracking error e = y - y_ref (output units):
+Per channel, with the tracking error e = y - r(t) against a reference r (output units):
 
     s = lambda e + e'                       (sliding surface)
-    v = -lambda e' - k sigma(s / eps) + y_ref''
+    v = -lambda e' - k sigma(s / eps) + r''
 
 sigma is ``sign`` (the paper), ``tanh``, ``sat`` (boundary layer, clip to [-1, 1]) or
-``smooth`` (z / (|z| + 1)). On the decoupled plant y'' = v this gives s' = -k sigma(s/eps):
-with ``sign`` the surface is reached at t = |s(0)| / k, then e decays as exp(-lambda t).
+``smooth`` (z / (|z| + 1)). On a channel y'' = v this gives s' = -k sigma(s/eps): with ``sign`` the surface is
+reached at t = |s(0)| / k, then e decays as exp(-lambda t). The controllers that use this
+law (``jaxflex.DecoupledSMC``, ``jaxflex.JointLinearisedSMC``) make their channels y'' = v.
 """
 
 from __future__ import annotations
@@ -98,7 +99,11 @@ def sliding_surface(gains: SMCGains, e: jax.Array, e_dot: jax.Array) -> jax.Arra
 def control_law(
     gains: SMCGains, e: jax.Array, e_dot: jax.Array, switching: str = "tanh", y_ref_ddot: jax.Array | float = 0.0
 ) -> tuple[jax.Array, jax.Array]:
-    """Decoupled-channel command v = -lambda e' - k sigma(s/eps) + y_ref''; returns (v, s)."""
+    """Channel command v = -lambda e' - k sigma(s/eps) + y_ref''; returns (v, s).
+
+    ``y_ref_ddot`` is the reference's acceleration r''(t), the feedforward of a moving
+    reference (0 for a set-point).
+    """
     s = sliding_surface(gains, e, e_dot)
     # s * (1/eps), not s / eps: under vmap XLA may or may not turn a division by a
     # broadcast operand into a product with its reciprocal, depending on the program, so

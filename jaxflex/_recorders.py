@@ -1,0 +1,135 @@
+"""What the integrator keeps of a run: the stored trajectory, or running metrics.
+
+A recorder is a static (hashable) setting of ``jaxflex.simulate``. Inside the scan it sees,
+at every RK4 step i, the state at the step's start, the state after it and the command of
+the step's first stage (the controller at t_i on the measured state). Two are built in:
+
+* ``Store(every)`` keeps every ``every``-th state and returns a ``Trajectory`` (memory
+  ~ horizon / every); the commands and ``aux`` at the stored samples are recomputed after
+  the loop from the stored states.
+* ``RunningMetrics(tol, explode_m)`` keeps only the running measures of ``Metrics`` in the
+  scan carry (memory independent of the horizon, resolution dt) and returns ``Metrics``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from ._metrics import Metrics
+from ._trajectory import Trajectory
+
+
+class Recorder:
+    """Base class of recorders (frozen dataclasses: they are static arguments of the jitted loop).
+
+    ``every``: steps between emissions (``None``: the recorder emits nothing and keeps
+    its results in the carry). ``loop`` below is the integrator's view of the run: its
+    fields ``plant_C``, ``reference``, ``dt``, ``n_steps``, ``x0``, ``u_limit`` and
+    ``command(i, x) -> (u, aux)`` (the controller at t_i on the measured state of step i).
+    """
+
+    every: int | None = None
+
+    def init(self, loop: Any) -> Any:
+        return ()
+
+    def update(self, loop: Any, carry: Any, i: jax.Array, x: jax.Array, x_new: jax.Array, u: jax.Array) -> Any:
+        return carry
+
+    def emit(self, loop: Any, carry: Any, x: jax.Array) -> Any:
+        return x
+
+    def finish(self, loop: Any, carry: Any, x_final: jax.Array, emitted: Any) -> Any:
+        raise NotImplementedError
+
+    def check(self, n_steps: int) -> None:
+        """Raise ``ValueError`` if the recorder cannot record ``n_steps`` steps."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Store(Recorder):
+    """Store every ``every``-th state (and t = 0): ``simulate`` returns a ``Trajectory``.
+
+    ``every`` must divide the number of steps; ``Store(n_steps)`` keeps the initial and
+    the final state only.
+    """
+
+    every: int = 1
+
+    def check(self, n_steps: int) -> None:
+        if not isinstance(self.every, int) or self.every < 1 or n_steps % self.every:
+            raise ValueError(f"save_every must be a positive integer dividing the {n_steps} steps, got {self.every!r}")
+
+    def finish(self, loop: Any, carry: Any, x_final: jax.Array, emitted: Any) -> Trajectory:
+        xs = jnp.concatenate([loop.x0[None, :], emitted], axis=0)
+        n = xs.shape[0]
+        idx = jnp.arange(n, dtype=jnp.int32) * self.every
+        t = jnp.arange(n, dtype=xs.dtype) * (loop.dt * self.every)
+        u, aux = jax.vmap(loop.command)(idx, xs)
+        r = jax.vmap(lambda ti: loop.reference(ti)[0])(t)
+        y = xs @ loop.plant_C.T
+        u_applied = jnp.clip(u, -loop.u_limit[None, :], loop.u_limit[None, :])
+        return Trajectory(t=t, x=xs, y=y, r=r, u=u, u_applied=u_applied, aux=aux)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunningMetrics(Recorder):
+    """Measure ``Metrics`` at every step in the scan carry: ``simulate`` returns ``Metrics``.
+
+    Attributes:
+        tol: the settling band, a fraction of the slew |r_1(T) - y_1(0)| (0.01).
+        explode_m: |output| [m] beyond which the run counts as diverged (default: only a
+            non-finite state, output or command counts).
+    """
+
+    tol: float = 0.01
+    explode_m: float = math.inf
+    every: None = None
+
+    def _band(self, loop: Any) -> jax.Array:
+        r_final = loop.reference(loop.n_steps * loop.dt)[0][0]
+        return self.tol * jnp.abs(r_final - loop.plant_C[0] @ loop.x0)
+
+    def init(self, loop: Any) -> Any:
+        dtype = loop.x0.dtype
+        n_in, n_modes = loop.u_limit.shape[0], loop.plant_C.shape[0] - 1
+        zero = jnp.zeros((), jnp.int32)
+        y0 = loop.plant_C @ loop.x0
+        return (y0, jnp.zeros(n_in, dtype), jnp.zeros(n_modes, dtype), zero - 1, zero - 1, self._band(loop))
+
+    def _measure(self, loop, carry, i, y, u):
+        _, peak_u, peak_modal, last_out, div_step, band = carry
+        peak_u = jnp.maximum(peak_u, jnp.abs(u))
+        peak_modal = jnp.maximum(peak_modal, jnp.abs(y[1:]))
+        r = loop.reference(i * loop.dt)[0]
+        last_out = jnp.where(jnp.abs(y[0] - r[0]) > band, i, last_out)
+        return peak_u, peak_modal, last_out
+
+    def update(self, loop: Any, carry: Any, i: jax.Array, x: jax.Array, x_new: jax.Array, u: jax.Array) -> Any:
+        y, _, _, _, div_step, band = carry
+        peak_u, peak_modal, last_out = self._measure(loop, carry, i, y, u)
+        y_new = loop.plant_C @ x_new
+        bad = ~jnp.all(jnp.isfinite(x_new)) | jnp.any(jnp.abs(y_new) > self.explode_m) | ~jnp.all(jnp.isfinite(u))
+        div_step = jnp.where((div_step < 0) & bad, i + 1, div_step)
+        return (y_new, peak_u, peak_modal, last_out, div_step, band)
+
+    def finish(self, loop: Any, carry: Any, x_final: jax.Array, emitted: Any) -> Metrics:
+        n = loop.n_steps
+        y, _, _, _, div_step, _ = carry
+        u, _ = loop.command(jnp.asarray(n, jnp.int32), x_final)
+        peak_u, peak_modal, last_out = self._measure(loop, carry, n, y, u)
+        dt = loop.dt
+        settle = jnp.where(last_out < 0, 0.0, jnp.where(last_out == n, jnp.inf, last_out * dt))
+        r_final = loop.reference(n * dt)[0]
+        return Metrics(
+            peak_voltage_V=peak_u,
+            settle_time_s=settle.astype(y.dtype),
+            max_modal_tip_m=peak_modal,
+            final_error_m=y - r_final,
+            diverged_step=div_step,
+        )
