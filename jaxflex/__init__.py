@@ -20,11 +20,8 @@ if _os.environ.get("JAXFLEX_ENABLE_X64", "1") != "0":
 
 from . import controllers as controllers
 from . import io as io
+from . import plant as plant
 from . import references as references
-from ._decoupling import Decoupling as Decoupling
-from ._decoupling import DecouplingError as DecouplingError
-from ._decoupling import decouple as decouple
-from ._decoupling import relative_degrees as relative_degrees
 from ._integrate import RK4_STABILITY_LIMIT as RK4_STABILITY_LIMIT
 from ._integrate import SensorNoise as SensorNoise
 from ._integrate import check_step_size as check_step_size
@@ -41,21 +38,25 @@ from ._metrics import reaching_time as reaching_time
 from ._metrics import settle_time as settle_time
 from ._metrics import slew as slew
 from ._metrics import trajectory_metrics as trajectory_metrics
-from ._model import Model as Model
-from ._model import build_model as build_model
-from ._params import LinkParams as LinkParams
 from ._recorders import Recorder as Recorder
 from ._recorders import RunningMetrics as RunningMetrics
 from ._recorders import Store as Store
-from ._smc import SWITCHING as SWITCHING
-from ._smc import SMCGains as SMCGains
-from ._smc import control_law as control_law
-from ._smc import sliding_surface as sliding_surface
-from ._smc import switch as switch
 from ._trajectory import Trajectory as Trajectory
 from .controllers import Controller as Controller
 from .controllers import DecoupledSMC as DecoupledSMC
 from .controllers import JointLinearisedSMC as JointLinearisedSMC
+from .controllers._decoupling import Decoupling as Decoupling
+from .controllers._decoupling import DecouplingError as DecouplingError
+from .controllers._decoupling import decouple as decouple
+from .controllers._decoupling import relative_degrees as relative_degrees
+from .controllers._smc import SWITCHING as SWITCHING
+from .controllers._smc import SMCGains as SMCGains
+from .controllers._smc import control_law as control_law
+from .controllers._smc import sliding_surface as sliding_surface
+from .controllers._smc import switch as switch
+from .plant import LinkParams as LinkParams
+from .plant import Model as Model
+from .plant import build_model as build_model
 from .references import Reference as Reference
 from .references import Setpoint as Setpoint
 from .references import as_reference as as_reference
@@ -94,13 +95,14 @@ __all__ = [
     "max_modal_tip",
     "max_stable_dt",
     "peak_voltage",
+    "plant",
     "reaching_time",
     "references",
     "relative_degrees",
     "settle_time",
     "simulate",
-    "sliding_surface",
     "slew",
+    "sliding_surface",
     "switch",
     "trajectory_metrics",
 ]

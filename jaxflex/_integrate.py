@@ -26,9 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import Model
 from ._recorders import Recorder, Store
 from ._validation import check_positive, check_shape, fmt, is_concrete
+from .plant import Model
 from .references import Reference, Setpoint, as_reference
 
 RK4_STABILITY_LIMIT = 2.78
@@ -166,6 +166,10 @@ def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool) -> tuple[fl
     if not np.all(np.isfinite(jac)):
         raise ValueError("the linearised closed loop is not finite: check the controller's gains and the plant")
     closed = float(np.max(np.abs(np.linalg.eigvals(jac))))
+    if not batch and hasattr(controller, "rates"):
+        # The law's own named rates (e.g. k/eps) are eigenvalues of the nominal loop; taking them
+        # exactly keeps the bound free of the eigensolver's last-bit noise.
+        closed = max([closed, *controller.rates().values()])
     open_loop = 0.0
     if u_limit is not None and np.any(np.isfinite(np.asarray(u_limit, dtype=float))):
         open_loop = float(np.max(np.abs(np.linalg.eigvals(np.asarray(plant.A, dtype=float)))))
@@ -310,8 +314,6 @@ def simulate(
     n_out, n_in, n_x = plant.n_outputs, plant.n_inputs, plant.n_states
     dtype = jnp.result_type(plant.A)
     reference = as_reference(reference, dtype)
-    if isinstance(reference, Setpoint):
-        check_shape("y_ref", reference.y, (n_out,))
     if hasattr(controller, "validate"):
         controller.validate(plant)
     reference.validate(n_out)

@@ -103,7 +103,7 @@ class RunningMetrics(Recorder):
         return (y0, jnp.zeros(n_in, dtype), jnp.zeros(n_modes, dtype), zero - 1, zero - 1, self._band(loop))
 
     def _measure(self, loop, carry, i, y, u):
-        _, peak_u, peak_modal, last_out, div_step, band = carry
+        _, peak_u, peak_modal, last_out, _, band = carry
         peak_u = jnp.maximum(peak_u, jnp.abs(u))
         peak_modal = jnp.maximum(peak_modal, jnp.abs(y[1:]))
         r = loop.reference(i * loop.dt)[0]

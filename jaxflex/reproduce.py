@@ -12,7 +12,7 @@ control. This module runs the same scenarios with jaxflex's public API and write
 Choices the paper leaves open, and what jaxflex does:
 
 **Units of the set-point and the gains.** jaxflex's outputs are y = [L·θ, φ₁(L)a₁,
-φ₂(L)a₂] in metres (DESIGN.md item 10), so the 45° set-point is y_ref[0] = L·π/4 and
+φ₂(L)a₂] in metres (README, Model notes 10), so the 45° set-point is y_ref[0] = L·π/4 and
 k_θ = 10 means 10 m/s² of tip arc. The paper's θ̈ = v_m drops the factor L (1.1 m).
 
 **"Only the joint angle is controlled"** (figures 5.1–5.7). The full decoupling needs
@@ -23,9 +23,9 @@ linearisation of the joint output alone on the motor input,
     u_m = (v_m - C₁A²x) / (C₁AB₁),   u_p¹ = u_p² = 0,
 
 which makes ÿ₁ = v_m exactly (C₁B = 0) and leaves the modes uncontrolled, excited by
-the slew through the inertial coupling and damped only by their own ξ. It is passed
-to ``jaxflex.simulate`` as a ``Decoupling`` whose PZT rows are zero
-(:func:`joint_only_decoupling`), so the recorded PZT commands are exactly 0 V.
+the slew through the inertial coupling and damped only by their own ξ. That is
+``jaxflex.JointLinearisedSMC``, a controller of its own: its PZT commands are exactly
+0 V, and it exposes the joint's sliding surface only.
 
 **Figures 5.1–5.5** use that joint-only controller (the paper's §5.1 is a SISO study);
 figures 5.8–5.11 use the full decoupling with the modal set-points 0.1 mm and 0.01 mm.
@@ -162,31 +162,22 @@ def paper_scenarios() -> list[Scenario]:
     return out
 
 
-def joint_only_decoupling(model: jf.Model) -> jf.Decoupling:
-    """SISO joint controller on the motor: u_m = (v_m - C₁A²x)/(C₁AB₁), PZT inputs 0 V.
-
-    With it ``jaxflex.simulate`` gives ÿ₁ = v_m exactly on the joint output (C₁B = 0),
-    while the modes run free. The returned ``Decoupling`` has zero PZT rows in F and G
-    and zero columns for the modal channels in G, so the modal SMC commands act on nothing.
-    """
-    c1 = model.C[0]
-    c1a = c1 @ model.A
-    d_m = c1a @ model.B[:, 0]
-    if not np.isfinite(float(d_m)) or float(d_m) == 0.0:
-        raise jf.DecouplingError(f"the motor does not act on the joint output: C₁AB₁ = {float(d_m):g}")
-    n_in, n_x, n_out = model.n_inputs, model.n_states, model.n_outputs
-    F = jnp.zeros((n_in, n_x), model.A.dtype).at[0].set(-(c1a @ model.A) / d_m)
-    G = jnp.zeros((n_in, n_out), model.A.dtype).at[0, 0].set(1.0 / d_m)
-    return jf.Decoupling(F=F, G=G, relative_degree=(1,) * n_out)
+def controller(model: jf.Model, scenario: Scenario) -> jf.Controller:
+    """The controller of a scenario: ``jf.JointLinearisedSMC`` (``"joint_only"``) or
+    ``jf.DecoupledSMC`` (``"decoupled"``), with the scenario's gains and switching."""
+    if scenario.controller == "joint_only":
+        return jf.JointLinearisedSMC.build(model, scenario.gains(), scenario.switching)
+    if scenario.controller == "decoupled":
+        return jf.DecoupledSMC.build(model, scenario.gains(), scenario.switching)
+    raise ValueError(f"controller must be one of {_CONTROLLERS}, got {scenario.controller!r}")
 
 
-def controller(model: jf.Model, name: str) -> jf.Decoupling:
-    """The ``Decoupling`` of a scenario's controller: ``"joint_only"`` or ``"decoupled"``."""
-    if name == "joint_only":
-        return joint_only_decoupling(model)
-    if name == "decoupled":
-        return jf.decouple(model)
-    raise ValueError(f"controller must be one of {_CONTROLLERS}, got {name!r}")
+def input_gain(model: jf.Model, scenario: Scenario) -> np.ndarray:
+    """dU/dv [V per m/s²]: how each input's command moves with each controlled channel's v."""
+    if scenario.controller == "joint_only":
+        ctrl = jf.JointLinearisedSMC.build(model, scenario.gains(), scenario.switching)
+        return np.asarray(ctrl.motor_gain, dtype=float) * np.eye(model.n_inputs, 1)
+    return np.asarray(jf.decouple(model).G, dtype=float)
 
 
 def reaching_band(scenario: Scenario, dt: float) -> float:
@@ -197,21 +188,14 @@ def reaching_band(scenario: Scenario, dt: float) -> float:
 
 def run(model: jf.Model, scenario: Scenario, *, t_final: float = T_FINAL, dt: float = DT) -> jf.Trajectory:
     """One ``jaxflex.simulate`` call for ``scenario`` (every step stored)."""
-    return jf.simulate(
-        model,
-        controller(model, scenario.controller),
-        scenario.gains(),
-        scenario.y_ref(float(model.length)),
-        t_final=t_final,
-        dt=dt,
-        switching=scenario.switching,
-    )
+    return jf.simulate(model, controller(model, scenario), scenario.y_ref(float(model.length)), t_final=t_final, dt=dt)
 
 
 def _reaching_times(scenario: Scenario, traj: jf.Trajectory, dt: float) -> np.ndarray:
-    k = np.asarray(scenario.k, dtype=float)
+    """First time |s_i| is inside the band, per controlled channel (the joint only for joint_only)."""
+    k = np.asarray(scenario.k, dtype=float)[: np.shape(traj.aux)[1]]
     band = k * dt if scenario.switching == "sign" else k / EPS_RATE
-    return np.array([float(jf.reaching_time(traj.t, traj.s[:, i], band[i])) for i in range(k.size)])
+    return np.array([float(jf.reaching_time(traj.t, traj.aux[:, i], band[i])) for i in range(k.size)])
 
 
 def sign_switching_range(
@@ -224,12 +208,11 @@ def sign_switching_range(
     over the reached channels; before that the term is constant and the stored command
     is the command. Returns (lower, upper), each of shape (n_samples, n_inputs).
     """
-    dec = controller(model, scenario.controller)
-    G = np.asarray(dec.G, dtype=float)
-    k = np.asarray(scenario.k, dtype=float)
+    G = input_gain(model, scenario)
+    k = np.asarray(scenario.k, dtype=float)[: G.shape[1]]
     t = np.asarray(traj.t)
     reached = t[:, None] >= _reaching_times(scenario, traj, dt)[None, :]  # (n_samples, n_channels)
-    w = -k[None, :] * np.sign(np.asarray(traj.s))  # switching term of each stored sample
+    w = -k[None, :] * np.sign(np.asarray(traj.aux))  # switching term of each stored sample
     centre = np.asarray(traj.u) - (reached * w) @ G.T
     half = (reached * k[None, :]) @ np.abs(G).T
     return centre - half, centre + half
@@ -237,9 +220,7 @@ def sign_switching_range(
 
 def summarize(model: jf.Model, scenario: Scenario, traj: jf.Trajectory, *, t_final: float, dt: float) -> dict:
     """The ``summary.json`` entry of one scenario, measured on ``traj``."""
-    y_ref = scenario.y_ref(float(model.length))
     gains = scenario.gains()
-    dec = controller(model, scenario.controller)
     entry = {
         "controller": scenario.controller,
         "controlled_channels": ["joint"] if scenario.controller == "joint_only" else ["joint", "mode1", "mode2"],
@@ -249,19 +230,19 @@ def summarize(model: jf.Model, scenario: Scenario, traj: jf.Trajectory, *, t_fin
         "dt": dt,
         "t_final_s": t_final,
         "switching": scenario.switching,
-        "y_ref_m": np.asarray(y_ref).tolist(),
-        "settle_time_s": float(jf.joint_settle_time(traj, y_ref)),
-        "reaching_time_s": float(jf.reaching_time(traj.t, traj.s[:, 0], reaching_band(scenario, dt))),
+        "y_ref_m": np.asarray(scenario.y_ref(float(model.length))).tolist(),
+        "settle_time_s": float(jf.joint_settle_time(traj)),
+        "reaching_time_s": float(jf.reaching_time(traj.t, traj.aux[:, 0], reaching_band(scenario, dt))),
         "reaching_band": reaching_band(scenario, dt),
         "reaching_time_per_channel_s": _reaching_times(scenario, traj, dt).tolist(),
         "peak_voltage_V": np.asarray(jf.peak_voltage(traj)).tolist(),
-        "final_error": np.asarray(jf.final_error(traj, y_ref)).tolist(),
+        "final_error": np.asarray(jf.final_error(traj)).tolist(),
         "max_modal_tip_m": np.asarray(jf.max_modal_tip(traj)).tolist(),
         "final_voltage_V": np.asarray(traj.u[-1]).tolist(),
     }
     if scenario.switching == "sign":
-        g_abs = np.abs(np.asarray(dec.G, dtype=float))
-        entry["sign_chatter_halfwidth_V"] = (g_abs @ np.asarray(scenario.k, dtype=float)).tolist()
+        g_abs = np.abs(input_gain(model, scenario))
+        entry["sign_chatter_halfwidth_V"] = (g_abs @ np.asarray(scenario.k, dtype=float)[: g_abs.shape[1]]).tolist()
     return entry
 
 
@@ -286,7 +267,7 @@ def _title(fig, key: str, note: str = "") -> None:
 
 
 def _np(traj: jf.Trajectory) -> dict[str, np.ndarray]:
-    return {f: np.asarray(getattr(traj, f)) for f in ("t", "x", "y", "u", "s")}
+    return {f: np.asarray(getattr(traj, f)) for f in ("t", "x", "y", "u", "aux")}
 
 
 def _sweep_figure(key, runs, names, labels, length, note):
@@ -372,7 +353,7 @@ def figures(model: jf.Model, trajs: dict[str, jf.Trajectory], scenarios: dict[st
     figs["fig5_2"] = _sweep_figure("fig5_2", runs, names, labels, length, note)
 
     j_sign, j_tanh = runs["joint_only"], runs["joint_only_tanh"]
-    t_reach = float(jf.reaching_time(trajs["joint_only"].t, trajs["joint_only"].s[:, 0], 10.0 * dt))
+    t_reach = float(jf.reaching_time(trajs["joint_only"].t, trajs["joint_only"].aux[:, 0], 10.0 * dt))
     centre = t_reach if np.isfinite(t_reach) else float(j_sign["t"][-1]) / 2
     zoom = _zoom_window(j_sign["t"], centre, 0.05)
     figs["fig5_3"] = _voltage_figure(
@@ -384,8 +365,8 @@ def figures(model: jf.Model, trajs: dict[str, jf.Trajectory], scenarios: dict[st
     band = 10.0 * dt
     zoom_s = _zoom_window(j_sign["t"], centre + 0.004, 0.006)
     for ax, window in zip(axes, [None, zoom_s]):
-        ax.plot(j_sign["t"], j_sign["s"][:, 0], color="C0", label="s_θ, sign (paper)")
-        ax.plot(j_tanh["t"], j_tanh["s"][:, 0], color="C3", ls="--", label="s_θ, tanh, ε = k/1000")
+        ax.plot(j_sign["t"], j_sign["aux"][:, 0], color="C0", label="s_θ, sign (paper)")
+        ax.plot(j_tanh["t"], j_tanh["aux"][:, 0], color="C3", ls="--", label="s_θ, tanh, ε = k/1000")
         ax.set_xlabel("time t [s]")
         if window:
             ax.set_xlim(*window)

@@ -1,4 +1,4 @@
-"""Falb–Wolovich decoupling (paper §3, DESIGN.md item 10)."""
+"""Falb–Wolovich decoupling (paper §3, README, Model note 10)."""
 
 import jax
 import jax.numpy as jnp

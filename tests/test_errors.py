@@ -23,7 +23,9 @@ def sim(setup, **kw):
     args.update(kw)
     g = args.pop("gains", gains)
     y = args.pop("y_ref", Y_REF)
-    return jf.simulate(model, dec, g, y, **args)
+    plant = args.pop("plant", model)
+    ctrl = jf.DecoupledSMC.build(model, g, args.pop("switching", "tanh"), decoupling=dec)
+    return jf.simulate(plant, ctrl, y, **args)
 
 
 @pytest.mark.parametrize(
@@ -61,11 +63,11 @@ def test_step_size_beyond_rk4_stability(setup):
         ValueError, match=r"dt = 0.003 s is beyond RK4's stability limit: channel \d switches at the rate k/eps"
     ) as info:
         sim(setup, t_final=0.3, dt=3e-3)
-    assert "k*dt/eps = 3" in str(info.value)
+    assert "dt times that rate is 3" in str(info.value)
     assert "Use dt <= 0.00278 s" in str(info.value)
     # the suggested dt is accepted
     _, model, dec, gains = setup
-    ok = jf.max_stable_dt(model, dec, gains)
+    ok = jf.max_stable_dt(model, jf.DecoupledSMC.build(model, gains, decoupling=dec))
     assert 2.7e-3 < ok <= 2.78e-3
     sim(setup, t_final=100 * ok, dt=ok)
 
@@ -73,8 +75,9 @@ def test_step_size_beyond_rk4_stability(setup):
 def test_step_size_with_saturation_includes_plant_rates(setup):
     _, model, dec, _ = setup
     slow = jf.SMCGains.create(1.0, [1.0, 1e-3, 1e-4], [1.0, 1e-3, 1e-4])
-    limit = jf.max_stable_dt(model, dec, slow, u_limit=jnp.array([10.0, 200.0, 200.0]))
-    assert limit < jf.max_stable_dt(model, dec, slow)
+    ctrl = jf.DecoupledSMC.build(model, slow, decoupling=dec)
+    limit = jf.max_stable_dt(model, ctrl, u_limit=jnp.array([10.0, 200.0, 200.0]))
+    assert limit < jf.max_stable_dt(model, ctrl)
     with pytest.raises(
         ValueError, match=r"the open-loop plant's fastest mode is 13\d\d rad/s, which governs while u_limit"
     ):
@@ -88,7 +91,7 @@ def test_traced_step_size_is_refused(setup):
 
 def test_plant_of_another_size(setup):
     other = jf.build_model(jf.LinkParams.paper(3), n_modes=3)
-    with pytest.raises(ValueError, match=r"plant.A must have the nominal model's shape \(6, 6\), got \(8, 8\)"):
+    with pytest.raises(ValueError, match=r"controller was built for 6 states, 3 inputs and 3 outputs; the plant has 8"):
         sim(setup, plant=other)
 
 

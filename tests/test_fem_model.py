@@ -1,4 +1,4 @@
-"""Beam FEM and modal model (paper §2.1–2.3, DESIGN.md items 3–9)."""
+"""Beam FEM and modal model (paper §2.1–2.3, README, Model notes 3–9)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 
 import jaxflex as jf
-from jaxflex import _fem
+from jaxflex.plant import _fem
 
 BETA_L = np.array([1.8751041, 4.6940911, 7.8547574, 10.9955407])
 

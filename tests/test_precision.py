@@ -1,4 +1,4 @@
-"""float32 against float64 on the paper's scenario (DESIGN.md item 13).
+"""float32 against float64 on the paper's scenario (README, Model notes 13).
 
 What float32 gives (measured here, asserted below with some margin), for the 45° slew with
 modal set-points 0.1 mm and 0.01 mm, tanh switching, 2 s at dt = 1e-4:
@@ -24,7 +24,8 @@ def runs():
         model = jf.build_model(jf.LinkParams.paper().astype(dtype))
         dec = jf.decouple(model)
         gains = jf.SMCGains.paper(dtype=dtype)
-        traj = jf.simulate(model, dec, gains, jnp.asarray(y_ref, dtype), t_final=2.0, dt=1e-4, save_every=10)
+        ctrl = jf.DecoupledSMC.build(model, gains, decoupling=dec)
+        traj = jf.simulate(model, ctrl, jnp.asarray(y_ref, dtype), t_final=2.0, dt=1e-4, save_every=10)
         out[dtype] = (model, dec, traj)
     return y_ref, out
 
@@ -32,7 +33,7 @@ def runs():
 def test_float32_runs_in_float32(runs):
     _, out = runs
     model, dec, traj = out[jnp.float32]
-    for leaf in (model.A, model.omega, dec.F, traj.x, traj.u, traj.s):
+    for leaf in (model.A, model.omega, dec.F, traj.x, traj.u, traj.aux):
         assert leaf.dtype == jnp.float32
 
 

@@ -34,12 +34,12 @@ def _paper_gains(lam_theta=10.0, k_theta=10.0):
     return jf.SMCGains.create([lam_theta, 10.0, 10.0], k, k / 1000.0)
 
 
-def _metrics(traj, y_ref, band):
+def _metrics(traj, band):
     return {
-        "settle_time_s": float(jf.joint_settle_time(traj, y_ref)),
-        "reaching_time_s": float(jf.reaching_time(traj.t, traj.s[:, 0], band)),
+        "settle_time_s": float(jf.joint_settle_time(traj)),
+        "reaching_time_s": float(jf.reaching_time(traj.t, traj.aux[:, 0], band)),
         "peak_voltage_V": np.asarray(jf.peak_voltage(traj)),
-        "final_error": np.asarray(jf.final_error(traj, y_ref)),
+        "final_error": np.asarray(jf.final_error(traj)),
     }
 
 
@@ -75,9 +75,10 @@ def test_pzt_controlled_equals_direct_simulate(run_dir, model):
     _, summary = run_dir
     L = float(model.length)
     y_ref = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
-    traj = jf.simulate(model, jf.decouple(model), _paper_gains(), y_ref, t_final=T_FINAL, dt=DT, switching="sign")
+    ctrl = jf.DecoupledSMC.build(model, _paper_gains(), "sign")
+    traj = jf.simulate(model, ctrl, y_ref, t_final=T_FINAL, dt=DT)
     entry = summary["scenarios"]["pzt_controlled"]
-    _assert_entry_matches(entry, _metrics(traj, y_ref, 10.0 * DT))
+    _assert_entry_matches(entry, _metrics(traj, 10.0 * DT))
     assert entry["switching"] == "sign"
     np.testing.assert_allclose(entry["eps"], [1e-2, 1e-4, 1e-5])
     # §5.2: the modal contributions reach their set-points 0.1 mm and 0.01 mm (within 1 %) ...
@@ -87,7 +88,8 @@ def test_pzt_controlled_equals_direct_simulate(run_dir, model):
 
 
 def test_joint_only_equals_direct_simulate(run_dir, model):
-    """The joint-only controller rebuilt here from the model matrices: u_m cancels C1 A^2 x, PZTs at 0 V."""
+    """JointLinearisedSMC equals a decoupled SMC whose decoupling, rebuilt here from the model
+    matrices, cancels C1 A^2 x on the motor only and leaves the PZTs at 0 V."""
     _, summary = run_dir
     c1a = model.C[0] @ model.A
     d_m = c1a @ model.B[:, 0]
@@ -97,9 +99,10 @@ def test_joint_only_equals_direct_simulate(run_dir, model):
     L = float(model.length)
     y_ref = jnp.array([L * np.pi / 4, 0.0, 0.0])
     for name, switching, band in (("joint_only", "sign", 10.0 * DT), ("joint_only_tanh", "tanh", 10.0 / 1000)):
-        traj = jf.simulate(model, dec, _paper_gains(), y_ref, t_final=T_FINAL, dt=DT, switching=switching)
+        ctrl = jf.DecoupledSMC.build(model, _paper_gains(), switching, decoupling=dec)
+        traj = jf.simulate(model, ctrl, y_ref, t_final=T_FINAL, dt=DT)
         entry = summary["scenarios"][name]
-        _assert_entry_matches(entry, _metrics(traj, y_ref, band))
+        _assert_entry_matches(entry, _metrics(traj, band))
         assert entry["peak_voltage_V"][1:] == [0.0, 0.0]
         # The modes are left free: they ring at the tip by millimetres.
         assert entry["max_modal_tip_m"][0] > 1e-3
@@ -107,15 +110,15 @@ def test_joint_only_equals_direct_simulate(run_dir, model):
 
 def test_sweeps_equal_direct_simulate_and_smc_theory(run_dir, model):
     _, summary = run_dir
-    dec = rp.joint_only_decoupling(model)
     L = float(model.length)
     y_ref = jnp.array([L * np.pi / 4, 0.0, 0.0])
     settle = {}
     for k in rp.K_THETA_SWEEP:
         entry = summary["scenarios"][f"k_theta={k:g}"]
         if k == rp.K_THETA_SWEEP[-1]:
-            traj = jf.simulate(model, dec, _paper_gains(k_theta=k), y_ref, t_final=T_FINAL, dt=DT, switching="sign")
-            _assert_entry_matches(entry, _metrics(traj, y_ref, k * DT))
+            ctrl = jf.JointLinearisedSMC.build(model, _paper_gains(k_theta=k), "sign")
+            traj = jf.simulate(model, ctrl, y_ref, t_final=T_FINAL, dt=DT)
+            _assert_entry_matches(entry, _metrics(traj, k * DT))
         # With sign switching on the double integrator, s' = -k sign(s): t_r = |s(0)| / k = lam L (pi/4) / k.
         assert entry["reaching_time_s"] == pytest.approx(10.0 * L * np.pi / 4 / k, abs=2 * DT)
         settle[k] = entry["settle_time_s"]
@@ -147,10 +150,11 @@ def test_out_existing_file_is_a_clear_error(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_joint_only_decoupling_makes_joint_a_double_integrator(model):
-    dec = rp.joint_only_decoupling(model)
-    cl = np.asarray(model.A + model.B @ dec.F)
-    # Row of y1'' = C1 A (A + B F) x must vanish: the joint has no drift, y1'' = v_m exactly.
-    c1 = np.asarray(model.C[0])
-    np.testing.assert_allclose(c1 @ np.asarray(model.A) @ cl, 0.0, atol=1e-8 * np.abs(c1 @ np.asarray(model.A)).max())
-    np.testing.assert_allclose(c1 @ np.asarray(model.A) @ np.asarray(model.B @ dec.G), [1.0, 0.0, 0.0], atol=1e-12)
+def test_joint_linearised_smc_makes_joint_a_double_integrator(model):
+    """With sign switching the linearised loop keeps only v = -lambda e': y1'' = v exactly, PZTs at 0 V."""
+    ctrl = jf.JointLinearisedSMC.build(model, _paper_gains(), "sign")
+    jac = np.asarray(jf.closed_loop_jacobian(model, ctrl))
+    c1a = np.asarray(model.C[0] @ model.A)
+    np.testing.assert_allclose(c1a @ jac, -10.0 * c1a, atol=1e-8 * np.abs(c1a).max())
+    u, s = ctrl(0.0, jnp.ones(6), jf.Setpoint(jnp.zeros(3)))
+    assert np.asarray(u)[1:].tolist() == [0.0, 0.0] and np.shape(s) == (1,)

@@ -1,4 +1,4 @@
-"""Closed-loop RK4 integrator and SMC (paper §4–5, DESIGN.md items 11–12)."""
+"""Closed-loop RK4 integrator and SMC (paper §4–5; README, Model notes 11–12)."""
 
 import jax
 import jax.numpy as jnp
@@ -9,6 +9,12 @@ import scipy.linalg
 import jaxflex as jf
 
 L = 1.1
+
+
+def sim(model, dec, gains, y_ref, *, switching="tanh", plant=None, **kw):
+    """The paper's controller on ``plant`` (default: the model itself) through ``jf.simulate``."""
+    ctrl = jf.DecoupledSMC.build(model, gains, switching, decoupling=dec)
+    return jf.simulate(model if plant is None else plant, ctrl, y_ref, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -23,16 +29,16 @@ def test_sign_reaching_time_and_sliding(setup):
     gains = jf.SMCGains.paper()
     y_ref = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
     dt = 1e-4
-    traj = jf.simulate(model, dec, gains, y_ref, t_final=1.5, dt=dt, switching="sign")
+    traj = sim(model, dec, gains, y_ref, t_final=1.5, dt=dt, switching="sign")
     s0 = np.asarray(gains.lam * (0.0 - y_ref))  # at rest: s(0) = lambda e(0)
-    np.testing.assert_allclose(np.asarray(traj.s[0]), s0, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(traj.aux[0]), s0, rtol=1e-12)
     k = np.asarray(gains.k)
     for i in range(3):
         band = k[i] * dt  # sign switching in discrete time holds s within one step's change
-        t_reach = float(jf.reaching_time(traj.t, traj.s[:, i], band))
+        t_reach = float(jf.reaching_time(traj.t, traj.aux[:, i], band))
         assert abs(t_reach - abs(s0[i]) / k[i]) <= 2 * dt, (i, t_reach, abs(s0[i]) / k[i])
         after = np.asarray(traj.t) >= t_reach
-        assert np.all(np.abs(np.asarray(traj.s[after, i])) <= band * (1 + 1e-9))
+        assert np.all(np.abs(np.asarray(traj.aux[after, i])) <= band * (1 + 1e-9))
         e = np.asarray(traj.y[:, i] - y_ref[i])
         # on the surface e' = -lambda e (+ the band): e decays to within band / lambda
         assert abs(e[-1]) <= 1e-3 * abs(e[0]) + band / float(gains.lam[i])
@@ -47,15 +53,15 @@ def test_rk4_is_fourth_order_against_expm(setup):
         jnp.array([10.0, 10.0, 10.0]), jnp.array([1.0, 1e-3, 1e-4]), jnp.array([1.0, 1e-3, 1e-4])
     )
     t_final = 0.5
-    J = np.asarray(jf.closed_loop_jacobian(model, dec, gains, "sat"))
+    J = np.asarray(jf.closed_loop_jacobian(model, jf.DecoupledSMC.build(model, gains, "sat", decoupling=dec)))
     c = np.asarray(model.B @ dec.G @ (gains.k * gains.lam / gains.eps * y_ref))
     aug = np.zeros((7, 7))
     aug[:6, :6], aug[:6, 6] = J, c
     exact = (scipy.linalg.expm(aug * t_final) @ np.r_[np.zeros(6), 1.0])[:6]
     errors = []
     for dt in (0.02, 0.01, 0.005):
-        traj = jf.simulate(model, dec, gains, y_ref, t_final=t_final, dt=dt, switching="sat")
-        s = np.asarray(traj.s)
+        traj = sim(model, dec, gains, y_ref, t_final=t_final, dt=dt, switching="sat")
+        s = np.asarray(traj.aux)
         assert np.all(np.abs(s / np.asarray(gains.eps)) < 1)  # stayed linear
         errors.append(np.abs(np.asarray(traj.y[-1]) - np.asarray(model.C) @ exact)[0])
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
@@ -67,9 +73,9 @@ def test_jit_equals_no_jit(setup):
     gains = jf.SMCGains.paper()
     y_ref = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
     kw = dict(t_final=0.02, dt=1e-4, switching="tanh")
-    jitted = jax.jit(lambda g, y: jf.simulate(model, dec, g, y, **kw))(gains, y_ref)
+    jitted = jax.jit(lambda g, y: sim(model, dec, g, y, **kw))(gains, y_ref)
     with jax.disable_jit():
-        eager = jf.simulate(model, dec, gains, y_ref, **kw)
+        eager = sim(model, dec, gains, y_ref, **kw)
     for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12 * np.abs(np.asarray(b)).max())
 
@@ -83,13 +89,13 @@ def test_vmap_equals_loop(setup):
     y_refs = jnp.array([[0.8, 1e-4, 1e-5], [0.5, 0.0, 0.0], [-0.3, -1e-4, 2e-5]])
     x0s = jnp.zeros((3, 6)).at[:, 1].set(jnp.array([1e-4, -2e-4, 0.0]))
     plants = jax.vmap(jf.build_model)(jax.vmap(lambda s: params.replace(E=params.E * s))(jnp.array([0.98, 1.0, 1.03])))
-    batched = jax.vmap(lambda g, y, x, p: jf.simulate(model, dec, g, y, x0=x, plant=p, **kw))(
+    batched = jax.vmap(lambda g, y, x, p: sim(model, dec, g, y, x0=x, plant=p, **kw))(
         gains, y_refs, x0s, plants
     )
     for i in range(3):
         g = jf.SMCGains(lam[i], k[i], k[i] / 1000)
         plant = jax.tree_util.tree_map(lambda a, i=i: a[i], plants)
-        single = jf.simulate(model, dec, g, y_refs[i], x0=x0s[i], plant=plant, **kw)
+        single = sim(model, dec, g, y_refs[i], x0=x0s[i], plant=plant, **kw)
         for a, b in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(batched)):
             np.testing.assert_allclose(
                 np.asarray(b[i]), np.asarray(a), rtol=1e-9, atol=1e-9 * np.abs(np.asarray(a)).max()
@@ -97,7 +103,7 @@ def test_vmap_equals_loop(setup):
 
 
 def _cost(model, dec, gains, y_ref, x0=None, plant=None):
-    traj = jf.simulate(model, dec, gains, y_ref, t_final=0.4, dt=1e-3, switching="tanh", x0=x0, plant=plant)
+    traj = sim(model, dec, gains, y_ref, t_final=0.4, dt=1e-3, switching="tanh", x0=x0, plant=plant)
     scale = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
     err = jnp.mean(((traj.y - y_ref[None, :]) / scale[None, :]) ** 2)
     volts = jnp.mean((traj.u / jnp.array([10.0, 200.0, 200.0])[None, :]) ** 2)
@@ -177,25 +183,25 @@ def test_saturation_records_commanded_and_applied(setup):
     _, model, dec = setup
     y_ref = jnp.array([L * np.pi / 4, 0.0, 0.0])
     limit = jnp.array([10.0, 200.0, 200.0])
-    traj = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-4, u_limit=limit)
+    traj = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-4, u_limit=limit)
     u, ua = np.asarray(traj.u), np.asarray(traj.u_applied)
     assert np.abs(u[:, 1:]).max() > 1e3  # the decoupling asks for kilovolts...
     np.testing.assert_array_equal(ua, np.clip(u, -np.asarray(limit), np.asarray(limit)))  # ...the PZTs get 200 V
-    free = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-4)
+    free = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-4)
     assert np.abs(np.asarray(free.y[:, 1:] - traj.y[:, 1:])).max() > 1e-6  # saturation changes the response
-    scalar = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-4, u_limit=200.0)
+    scalar = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-4, u_limit=200.0)
     assert np.abs(np.asarray(scalar.u_applied)).max() <= 200.0
 
 
 def test_save_every_thins_the_same_trajectory(setup):
     _, model, dec = setup
     y_ref = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
-    full = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.2, dt=1e-4)
-    thin = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.2, dt=1e-4, save_every=50)
+    full = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.2, dt=1e-4)
+    thin = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.2, dt=1e-4, save_every=50)
     assert full.t.shape == (2001,) and thin.t.shape == (41,)
     np.testing.assert_allclose(np.asarray(thin.x), np.asarray(full.x[::50]), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.asarray(thin.t), np.asarray(full.t[::50]))
-    unrolled = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.2, dt=1e-4, save_every=50, unroll=5)
+    unrolled = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.2, dt=1e-4, save_every=50, unroll=5)
     np.testing.assert_allclose(np.asarray(unrolled.x), np.asarray(thin.x), rtol=1e-12, atol=1e-15)
 
 
@@ -203,10 +209,10 @@ def test_mismatched_plant_output_is_the_plants(setup):
     params, model, dec = setup
     plant = jf.build_model(params.replace(E=params.E * 1.05, J_m=params.J_m * 1.1))
     y_ref = jnp.array([L * np.pi / 4, 0.0, 0.0])
-    traj = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=1.5, dt=1e-4, plant=plant)
+    traj = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=1.5, dt=1e-4, plant=plant)
     np.testing.assert_allclose(np.asarray(traj.y), np.asarray(traj.x) @ np.asarray(plant.C).T, rtol=1e-12)
     # the cancellation is no longer exact: the modes are excited, unlike on the nominal plant
-    nominal = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=1.5, dt=1e-4)
+    nominal = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=1.5, dt=1e-4)
     assert float(jf.max_modal_tip(nominal).max()) < 1e-9
     assert float(jf.max_modal_tip(traj).max()) > 1e-7
     assert abs(float(traj.y[-1, 0] - y_ref[0])) < 1e-2 * float(y_ref[0])  # the slew still completes
@@ -215,15 +221,15 @@ def test_mismatched_plant_output_is_the_plants(setup):
 def test_metrics(setup):
     _, model, dec = setup
     y_ref = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
-    traj = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=2.0, dt=1e-3, switching="tanh")
+    traj = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=2.0, dt=1e-3, switching="tanh")
     np.testing.assert_allclose(np.asarray(jf.peak_voltage(traj)), np.abs(np.asarray(traj.u)).max(0))
-    np.testing.assert_allclose(np.asarray(jf.final_error(traj, y_ref)), np.asarray(traj.y[-1] - y_ref))
-    ts = float(jf.joint_settle_time(traj, y_ref))
+    np.testing.assert_allclose(np.asarray(jf.final_error(traj)), np.asarray(traj.y[-1] - y_ref))
+    ts = float(jf.joint_settle_time(traj))
     e = np.abs(np.asarray(traj.y[:, 0] - y_ref[0]))
     t = np.asarray(traj.t)
     assert e[t > ts].max() <= 0.01 * float(y_ref[0]) < e[t == ts][0]
-    short = jf.simulate(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-3)
-    assert float(jf.joint_settle_time(short, y_ref)) == np.inf  # not settled within the horizon
+    short = sim(model, dec, jf.SMCGains.paper(), y_ref, t_final=0.5, dt=1e-3)
+    assert float(jf.joint_settle_time(short)) == np.inf  # not settled within the horizon
     assert float(jf.settle_time(t, jnp.full(t.shape, 1.0), 1.0)) == 0.0
 
 

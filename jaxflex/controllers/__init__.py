@@ -1,4 +1,6 @@
-"""Control laws: pytrees evaluated as ``controller(t, x, reference) -> (u, aux)``.
+"""Control laws: pytrees evaluated as ``controller(t, x, reference) -> (u, aux)``, and the
+pieces they are built from: the Falb–Wolovich decoupling (``decouple``, paper §3) and the
+first-order sliding mode law (``SMCGains``, ``control_law``, paper §4).
 
 A controller is built from the nominal model and holds everything it needs (gains,
 feedback matrices; flags such as the switching function as static fields). ``u`` is the
@@ -14,6 +16,28 @@ runs through ``simulate``, ``jit``, ``vmap``, ``grad``, the tuner and Monte Carl
 
 from ._base import Controller as Controller
 from ._decoupled import DecoupledSMC as DecoupledSMC
+from ._decoupling import Decoupling as Decoupling
+from ._decoupling import DecouplingError as DecouplingError
+from ._decoupling import decouple as decouple
+from ._decoupling import relative_degrees as relative_degrees
 from ._joint import JointLinearisedSMC as JointLinearisedSMC
+from ._smc import SWITCHING as SWITCHING
+from ._smc import SMCGains as SMCGains
+from ._smc import control_law as control_law
+from ._smc import sliding_surface as sliding_surface
+from ._smc import switch as switch
 
-__all__ = ["Controller", "DecoupledSMC", "JointLinearisedSMC"]
+__all__ = [
+    "SWITCHING",
+    "Controller",
+    "DecoupledSMC",
+    "Decoupling",
+    "DecouplingError",
+    "JointLinearisedSMC",
+    "SMCGains",
+    "control_law",
+    "decouple",
+    "relative_degrees",
+    "sliding_surface",
+    "switch",
+]

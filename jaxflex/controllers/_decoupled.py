@@ -16,11 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._decoupling import Decoupling, decouple
-from .._model import Model
-from .._smc import SWITCHING, SMCGains, control_law
-from .._validation import check_shape, fmt, is_concrete
+from .._validation import fmt, is_concrete
+from ..plant import Model
 from ._base import Controller
+from ._decoupling import Decoupling, decouple
+from ._smc import SWITCHING, SMCGains, control_law
 
 
 @jax.tree_util.register_dataclass
@@ -112,8 +112,12 @@ class DecoupledSMC(Controller):
 
     def validate(self, plant: Model) -> None:
         n_out, n_in, n_x = plant.n_outputs, plant.n_inputs, plant.n_states
-        check_shape("controller.feedback", self.feedback, (2 * n_out + n_in, n_x))
-        check_shape("controller.G", self.G, (n_in, n_out))
+        mine = (self.feedback.shape[-1], self.G.shape[-2], self.G.shape[-1])
+        if mine != (n_x, n_in, n_out) or self.feedback.shape[-2] != 2 * n_out + n_in:
+            raise ValueError(
+                f"the controller was built for {mine[0]} states, {mine[1]} inputs and {mine[2]} outputs; the plant "
+                f"has {n_x} states, {n_in} inputs and {n_out} outputs"
+            )
         self.gains.validate(n_out)
         if is_concrete(self.feedback, self.G) and not (
             np.all(np.isfinite(np.asarray(self.feedback))) and np.all(np.isfinite(np.asarray(self.G)))

@@ -17,11 +17,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._decoupling import DecouplingError
-from .._model import Model
-from .._smc import SWITCHING, SMCGains, control_law
 from .._validation import check_shape, fmt, is_concrete
+from ..plant import Model
 from ._base import Controller
+from ._decoupling import DecouplingError
+from ._smc import SWITCHING, SMCGains, control_law
 
 
 @jax.tree_util.register_dataclass

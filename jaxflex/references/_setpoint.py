@@ -6,7 +6,9 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from .._validation import check_shape, fmt, is_concrete
 from ._base import Reference
 
 
@@ -24,6 +26,11 @@ class Setpoint(Reference):
     """
 
     y: jax.Array
+
+    def validate(self, n_outputs: int) -> None:
+        check_shape("y_ref", self.y, (n_outputs,))
+        if is_concrete(self.y) and not np.all(np.isfinite(np.asarray(self.y))):
+            raise ValueError(f"y_ref must be finite, got {fmt(self.y)}")
 
     def __call__(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         zero = jnp.zeros_like(self.y)

@@ -1,4 +1,4 @@
-"""Falb–Wolovich state-feedback decoupling (paper §3.1–3.2, DESIGN.md item 10).
+"""Falb–Wolovich state-feedback decoupling (paper §3.1–3.2, README, Model note 10).
 
 For output i the relative degree d_i is the smallest j with C_i A^j B != 0. With
 D_i = C_i A^{d_i} B and Ã_i = C_i A^{d_i + 1}, the feedback u = F x + G v with
@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import Model
-from ._validation import is_concrete
+from .._validation import is_concrete
+from ..plant import Model
 
 # C_i A^j B counts as zero below this fraction of |C_i A^j| |B|.
 _ZERO_TOL = 1e-10

@@ -1,4 +1,4 @@
-"""Modal model of the manipulator with PZT actuators (paper §2.1–2.3, DESIGN.md items 3–9).
+"""Modal model of the manipulator with PZT actuators (paper §2.1–2.3, README, Model notes 3–9).
 
 Generalised coordinates q = [theta, a_1, ..., a_n], inputs u = [u_m, u_p^1, ..., u_p^p].
 
@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._validation import check_shape
 from . import _fem
 from ._params import LinkParams
-from ._validation import check_shape
 
 
 @jax.tree_util.register_dataclass
@@ -102,7 +102,7 @@ def build_model(
         n_elements: number of Hermite beam elements (>= 2 * n_modes, default 40).
         n_modes: number of flexible modes kept, 1 to 4 (default 2, the paper's choice).
         pzt_cross_stiffness: full PZT stiffness matrix (default). ``False`` keeps only its
-            diagonal, the paper's orthogonality assumption (DESIGN.md item 6).
+            diagonal, the paper's orthogonality assumption (README, Model note 6).
 
     Returns:
         A ``Model``. Pure JAX: works under ``jit`` (``n_elements``, ``n_modes`` and the flag

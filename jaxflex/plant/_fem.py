@@ -1,7 +1,7 @@
 """Euler–Bernoulli finite-element beam, clamped at the hub and free at the tip (paper §2.1).
 
 Hermite cubic elements with two nodal degrees of freedom (w, w'). The element mass
-matrix carries the element length l in its prefactor, rho*S*l/420 (DESIGN.md item 3).
+matrix carries the element length l in its prefactor, rho*S*l/420 (README, Model note 3).
 The generalised symmetric eigenproblem K v = omega^2 M v is solved in its inverse form
 (M v = omega^-2 K v, Jacobi-scaled, reduced with a Cholesky factor of K) with ``eigh``,
 so that gradients flow to the parameters. Round-off in omega_1 is about 1e-10 relative.
@@ -9,7 +9,7 @@ so that gradients flow to the parameters. Round-off in omega_1 is about 1e-10 re
 Modes are normalised so that  int_0^L phi_i(r)^2 dr = L  (dimensionless shapes, the
 classical cantilever normalisation, for which |phi_i(L)| = 2) with phi_i(L) > 0.
 The sign convention matters beyond plots: it keeps the modal bases of a nominal
-and a perturbed beam aligned, which Monte Carlo relies on (DESIGN.md item 9).
+and a perturbed beam aligned, which Monte Carlo relies on (README, Model note 9).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ _G3_W = np.array([5.0, 8.0, 5.0]) / 18.0
 
 
 def element_mass(rho_s: jax.Array, l: jax.Array) -> jax.Array:
-    """Consistent element mass matrix  rho*S*l/420 * [...]  (DESIGN.md item 3)."""
+    """Consistent element mass matrix  rho*S*l/420 * [...]  (README, Model note 3)."""
     m = jnp.array(
         [
             [156.0, 22.0 * l, 54.0, -13.0 * l],

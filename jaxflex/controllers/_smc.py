@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_positive, check_shape, is_concrete
+from .._validation import check_positive, check_shape, is_concrete
 
 SWITCHING = ("sign", "tanh", "sat", "smooth")
 

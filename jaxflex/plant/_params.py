@@ -1,4 +1,4 @@
-"""Physical parameters of the manipulator (paper, Tables 2.1–2.3; DESIGN.md items 1, 2, 7, 8).
+"""Physical parameters of the manipulator (paper, Tables 2.1–2.3; README, Model notes 1, 2, 7, 8).
 
 All quantities are SI. Every field is an array leaf, so a batch of parameter sets
 (one leading axis on every field) can be passed through ``jax.vmap``.
@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_finite, check_positive, check_range, fmt, is_concrete
+from .._validation import check_finite, check_positive, check_range, fmt, is_concrete
 
 # Extra patch positions used by ``LinkParams.paper(n_modes=3 or 4)``. The paper has two
 # patches (Table 2.3); a third and fourth are jaxflex's choice, placed where the third
@@ -31,15 +31,15 @@ class LinkParams:
         rho: density [kg/m^3] (2700).
         L: length [m] (1.1).
         E: Young's modulus [Pa] (6.9e10).
-        S: cross-section area [m^2] (8e-4; DESIGN.md item 1 corrects the printed 8e-8).
+        S: cross-section area [m^2] (8e-4; README, Model note 1 corrects the printed 8e-8).
         I: second moment of area [m^4] (2.67e-8).
     Motor-hub (Table 2.2):
         J_m: motor-fixture inertia [kg m^2] (4e-3).
         B_m: viscous friction [N m s/rad] (6.79e-2).
         k_m: motor constant [N m/V] (1).
-    Damping (DESIGN.md item 7):
+    Damping (README, Model note 7):
         xi: modal damping ratios [-], shape (n_modes,) (0.01 each).
-    PZT patches (Table 2.3, DESIGN.md item 8), each of shape (n_patches,):
+    PZT patches (Table 2.3, README, Model note 8), each of shape (n_patches,):
         d31: charge constant [C/N = m/V] (175e-12).
         E_c: Young's modulus of the ceramic [Pa] (6.5e10).
         W_c: patch width [m] (0.025).
@@ -50,7 +50,7 @@ class LinkParams:
             ((0.100, 0.150) and (0.125, 0.175)).
 
     The beam thickness ``t_b`` needed by the PZT formulas is derived, ``sqrt(12 I / S)``
-    (DESIGN.md item 2). The PZT mass is neglected, as in the paper (DESIGN.md item 8).
+    (README, Model note 2). The PZT mass is neglected, as in the paper (README, Model note 8).
     """
 
     rho: jax.Array
@@ -87,7 +87,7 @@ class LinkParams:
 
     @classmethod
     def paper(cls, n_modes: int = 2, *, dtype: Any = None) -> LinkParams:
-        """The default preset: Tables 2.1–2.3 with the corrections of DESIGN.md.
+        """The default preset: Tables 2.1–2.3 with the corrections of the README's Model notes.
 
         S = 8e-4 m^2 (item 1), xi = 0.01 for every mode (item 7). ``n_modes`` other
         than 2 keeps the paper's first patch (n_modes=1) or adds patches at
@@ -127,7 +127,7 @@ class LinkParams:
         """Table 2.1 exactly as printed (S = 8e-8 m^2), kept for the record.
 
         Physically inconsistent: with I = 2.67e-8 m^4 it implies a 2 m thick beam
-        (DESIGN.md item 1). A ``UserWarning`` says so.
+        (README, Model note 1). A ``UserWarning`` says so.
         """
         warnings.warn(
             "LinkParams.paper_as_printed(): S = 8e-8 m^2 with I = 2.67e-8 m^4 is physically "

@@ -1,0 +1,13 @@
+"""The plant: physical parameters -> beam finite elements -> modal model and state space
+(paper §2; README, Model notes 1–9).
+
+``LinkParams`` (SI units, a pytree) -> ``build_model`` (Hermite beam elements, clamped-free
+modes, the modal mass, stiffness, damping and PZT force matrices) -> ``Model`` (A, B, C of
+x = [theta, a, theta', a'], u = [u_m, u_p^1, ...], y = [L theta, phi_i(L) a_i]).
+"""
+
+from ._model import Model as Model
+from ._model import build_model as build_model
+from ._params import LinkParams as LinkParams
+
+__all__ = ["LinkParams", "Model", "build_model"]
