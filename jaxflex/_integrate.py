@@ -161,7 +161,10 @@ def closed_loop_jacobian(plant: Model, controller: Any) -> jax.Array:
 
 def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool) -> tuple[float, float]:
     """(fastest closed-loop rate, fastest open-loop rate or 0) [1/s]."""
-    jac = jax.vmap(_jacobian, in_axes=(None, 0))(plant, controller) if batch else _jacobian(plant, controller)
+    # Concrete plant and controller inside an outer trace (e.g. jit over the reference alone):
+    # evaluate the Jacobian now rather than staging it into that trace.
+    with jax.ensure_compile_time_eval():
+        jac = jax.vmap(_jacobian, in_axes=(None, 0))(plant, controller) if batch else _jacobian(plant, controller)
     jac = np.asarray(jac, dtype=float)
     if not np.all(np.isfinite(jac)):
         raise ValueError("the linearised closed loop is not finite: check the controller's gains and the plant")
@@ -319,6 +322,7 @@ def simulate(
     reference.validate(n_out)
     x0 = jnp.zeros(n_x, dtype) if x0 is None else jnp.asarray(x0, dtype=dtype)
     check_shape("x0", x0, (n_x,))
+    u_limit_given = u_limit  # as given (None or concrete), for the step-size check inside an outer trace
     u_limit = _as_limit(u_limit, n_in, dtype)
     b_w = None
     if disturbance is not None:
@@ -331,10 +335,10 @@ def simulate(
         if not np.all(np.isfinite(np.asarray(x0))):
             raise ValueError(f"x0 must be finite, got {fmt(x0)}")
         check_positive("u_limit", np.where(np.isinf(np.asarray(u_limit)), 1.0, np.asarray(u_limit)))
-    if is_concrete(plant, controller):
+    if is_concrete(plant, controller, u_limit_given):
         if not np.all(np.isfinite(np.asarray(plant.A))) or not np.all(np.isfinite(np.asarray(plant.B))):
             raise ValueError("the plant holds non-finite values: check the parameters")
-        check_step_size(plant, controller, float(dt), u_limit)
+        check_step_size(plant, controller, float(dt), u_limit_given)
 
     return _run_jit(
         plant,

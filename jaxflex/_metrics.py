@@ -158,7 +158,8 @@ class Spec:
 
     def passed(self, m: Metrics, t_final: float) -> jax.Array:
         """True where a response passes (works on batches; a diverged response fails)."""
-        limits = jnp.asarray(self.u_limit_V, dtype=m.peak_voltage_V.dtype)
+        # Explicit broadcasts: a batch (leading axis) works under jax_numpy_rank_promotion="raise".
+        limits = jnp.broadcast_to(jnp.asarray(self.u_limit_V, dtype=m.peak_voltage_V.dtype), m.peak_voltage_V.shape)
         ok = ~m.diverged
         ok &= jnp.all(m.peak_voltage_V <= limits, axis=-1)
         ok &= jnp.isfinite(m.settle_time_s) & (m.settle_time_s <= self.settle_max(t_final))
@@ -173,12 +174,15 @@ class Spec:
         contribution below ``max_modal_tip_m``.
         """
         dtype = m.peak_voltage_V.dtype
-        limits = jnp.asarray(self.u_limit_V, dtype=dtype)
+        limits = jnp.broadcast_to(jnp.asarray(self.u_limit_V, dtype=dtype), m.peak_voltage_V.shape)
+        e1 = jnp.abs(m.final_error_m[..., :1])
+        # |slew| per response, (..., 1): a batch of slews pairs with the batch of errors.
+        band = self.settle_tol * jnp.broadcast_to(jnp.abs(jnp.asarray(slew, dtype=dtype))[..., None], e1.shape)
         tiny = jnp.finfo(dtype).tiny
         margins = jnp.concatenate(
             [
                 jnp.log(jnp.maximum(m.peak_voltage_V, tiny) / limits),
-                jnp.log(jnp.maximum(jnp.abs(m.final_error_m[..., :1]), tiny) / (self.settle_tol * jnp.abs(slew))),
+                jnp.log(jnp.maximum(e1, tiny) / band),
                 jnp.log(jnp.maximum(m.max_modal_tip_m, tiny) / self.max_modal_tip_m),
             ],
             axis=-1,

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -12,7 +15,7 @@ import jaxflex as jf
 import tuning
 from jaxflex.cli import main
 from tuning.baseline import search
-from tuning.sweep import parse_gain_name, sweep
+from tuning.sweep import leaf_names, parse_name, sweep
 
 
 @pytest.fixture(scope="module")
@@ -22,49 +25,116 @@ def problem():
 
 @pytest.fixture(scope="module")
 def base(problem):
-    g = jf.SMCGains.paper()
-    return jf.SMCGains(g.lam, g.k, problem.eps_for(g.k))
+    return problem.controller  # the paper's gains, eps = k / 1000
 
 
-def test_grid_sweep_equals_one_by_one_evaluation(problem, base):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class JointPD(jf.Controller):
+    """u_m = kp e + kd e' on the joint output (written outside the library); PZTs at 0 V."""
+
+    kp: jax.Array
+    kd: jax.Array
+    c1: jax.Array
+    c1a: jax.Array
+    n_inputs: int = dataclasses.field(default=3, metadata=dict(static=True))
+
+    def __call__(self, t, x, reference):
+        r, r_dot, _ = reference(t)
+        e, e_dot = r[0] - self.c1 @ x, r_dot[0] - self.c1a @ x
+        return jnp.zeros(self.n_inputs, x.dtype).at[0].set(self.kp * e + self.kd * e_dot), ()
+
+
+def test_grid_sweep_equals_one_by_one_evaluation(problem, base, monkeypatch):
+    checked = []
+    check = jf.check_step_size
+
+    def spy(plant, controller, dt, u_limit=None, *, batch=False):
+        checked.append((np.shape(controller.gains.lam), batch))
+        return check(plant, controller, dt, u_limit, batch=batch)
+
+    monkeypatch.setattr(jf, "check_step_size", spy)
     lam = [2.0, 10.0, 30.0]
     k = [0.01, 1.0]
     res = sweep(problem, base, ("lam_theta", lam), ("k_theta", k), chunk=4)  # 6 points: a padded last chunk
+    # The one RK4 check of the core, over the whole batch at once.
+    assert checked == [((6, 3), True)]
     assert res.cost.shape == (2, 3) and res.peak_voltage_V.shape == (2, 3, 3)
+    assert res.metrics.settle_time_s.shape == (2, 3) and res.gains.lam.shape == (6, 3)
+    # Only the swept gains are batched; the decoupling is shared.
+    assert res.controllers.feedback.shape == base.feedback.shape
     for iy, kv in enumerate(k):
         for ix, lv in enumerate(lam):
-            g = jf.SMCGains(base.lam.at[0].set(lv), base.k.at[0].set(kv), problem.eps_for(base.k.at[0].set(kv)))
-            one = tuning.evaluate(problem, g)
-            np.testing.assert_allclose(res.cost[iy, ix], float(one["cost"]), rtol=1e-10)
-            np.testing.assert_allclose(res.peak_voltage_V[iy, ix], np.asarray(one["peak_voltage_V"]), rtol=1e-10)
+            kk = base.gains.k.at[0].set(kv)
+            ctrl = base.replace(gains=jf.SMCGains(base.gains.lam.at[0].set(lv), kk, problem.eps_for(kk)))
+            one = tuning.evaluate(problem, ctrl)
+            np.testing.assert_allclose(res.cost[iy, ix], float(one.cost), rtol=1e-10)
+            np.testing.assert_allclose(res.peak_voltage_V[iy, ix], np.asarray(one.metrics.peak_voltage_V), rtol=1e-10)
+            np.testing.assert_allclose(res.controller(3 * iy + ix).gains.eps, ctrl.gains.eps, rtol=1e-15)
     # PZT voltage follows the joint's switching gain: only k_theta = 0.01 is within the limits.
     assert res.feasible[0].all() and not res.feasible[1].any()
     i = res.best("cost")
     assert res.point(i)["feasible"] and res.point(i)["gains"]["k"][0] == pytest.approx(0.01)
+    assert set(res.point(i)) == {"gains", "cost", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "feasible"}
 
 
 def test_batch_sweep_and_errors(problem, base):
-    batch = jf.SMCGains(*(np.stack([np.asarray(getattr(base, n))] * 3) for n in ("lam", "k", "eps")))
-    res = sweep(problem, batch)
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a] * 3), base.gains)
+    res = sweep(problem, batch)  # a batch of gain sets of the problem's controller
     assert res.cost.shape == (3,)
     assert np.ptp(res.cost) == 0.0
-    with pytest.raises(ValueError, match="gain name"):
-        parse_gain_name("mu_theta", 3)
-    with pytest.raises(ValueError, match="RK4"):
+    names = list(leaf_names(base))
+    assert names == [f"{g}_{c}" for g in ("lam", "k", "eps") for c in ("theta", "a1", "a2")]
+    assert parse_name("k_a1", base) == (("gains", "k"), 1)
+    with pytest.raises(ValueError, match=r"sweep leaf name must be one of \['lam_theta', .*\], got 'mu_theta'"):
+        parse_name("mu_theta", base)
+    # Beyond RK4's limit: the core's check names the rate and the dt to use.
+    with pytest.raises(ValueError, match=r"beyond RK4's stability limit: the fastest rate .* is 5000 1/s"):
         sweep(problem, base, ("lam_theta", [1.0, 5000.0]), ("k_theta", [0.1]))
+    with pytest.raises(ValueError, match=r"sweep gains\.lam must all be finite and > 0, got \[-1\.0\]"):
+        sweep(problem, base, ("lam_theta", [-1.0]), ("k_theta", [0.1]))
+    with pytest.raises(ValueError, match="the two sweep axes must be different leaves"):
+        sweep(problem, base, ("lam_theta", [1.0]), ("lam_theta", [2.0]))
+    with pytest.raises(ValueError, match="give both sweep axes"):
+        sweep(problem, base, ("lam_theta", [1.0]))
+    with pytest.raises(ValueError, match="base must be one controller"):
+        sweep(problem, batch, ("lam_theta", [1.0]), ("k_theta", [0.1]))
+    with pytest.raises(ValueError, match="needs leaves with a leading batch axis"):
+        sweep(problem, base)
+
+
+def test_sweep_any_controller(problem):
+    pd = JointPD(jnp.asarray(9.0), jnp.asarray(4.0), problem.model.C[0], (problem.model.C @ problem.model.A)[0])
+    pd_problem = problem.replace(controller=pd)
+    # Scalar leaves are named by their field; the model rows (6 entries) are not sweepable.
+    assert list(leaf_names(pd)) == ["kp", "kd"]
+    res = sweep(pd_problem, pd, ("kp", [5.0, 9.0]), ("kd", [2.0, 4.0]))
+    assert res.cost.shape == (2, 2) and res.gains is None
+    one = tuning.evaluate(pd_problem, dataclasses.replace(pd, kp=jnp.asarray(5.0), kd=jnp.asarray(4.0)))
+    np.testing.assert_allclose(res.cost[1, 0], float(one.cost), rtol=1e-10)
+    assert res.point(2)["leaves"] == {"kp": 5.0, "kd": 4.0}
+    # The motor's command starts at kp times the slew, and the peak grows with kp.
+    peak = res.peak_voltage_V[:, :, 0]
+    assert np.all(peak >= np.array([5.0, 9.0]) * problem.slew * (1 - 1e-12)) and np.all(peak[:, 1] > peak[:, 0])
+    assert np.all(res.peak_voltage_V[..., 1:] == 0.0)
 
 
 def test_cmaes_baseline_improves_and_counts_simulations(problem, base):
     space = tuning.gain_space(problem, base, free_lam=[True, False, False], free_k=[True, False, False])
-    start = float(tuning.evaluate(problem, space.gains(space.initial()))["cost"])
+    start_ctrl, start_ref = space.unflatten(space.initial())
+    start = float(tuning.evaluate(problem, start_ctrl, None, start_ref).cost)
     res = search(problem, space, budget=60, seed=0, target=None)
     assert res.n_simulations <= 60 and res.n_simulations % 6 == 0  # popsize 4 + 3 ln 2 = 6
     assert res.cost < 0.5 * start
+    assert float(tuning.evaluate(problem, res.controller).cost) == pytest.approx(res.cost, rel=1e-9)
+    assert res.gains.lam[1] == 10.0 and res.theta.shape == (2,)
     assert [t["simulations"] for t in res.best_so_far] == sorted(t["simulations"] for t in res.best_so_far)
     hit = search(problem, space, budget=60, seed=0, target=start)
     assert hit.simulations_to_target is not None and hit.simulations_to_target <= 6
     rnd = search(problem, space, method="random", budget=32, seed=1)
     assert rnd.n_simulations == 32 and np.isfinite(rnd.cost)
+    with pytest.raises(ValueError, match=r"baseline method must be one of \('cmaes', 'random'\), got 'grid'"):
+        search(problem, space, method="grid")
 
 
 def test_cli_sweep_writes_maps_and_numbers(tmp_path, capsys):
@@ -79,12 +149,19 @@ def test_cli_sweep_writes_maps_and_numbers(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "grid best" in text and "tuned" in text
     rows = list(csv.DictReader((out / "sweep.csv").open()))
-    assert len(rows) == 9 and {"lam_theta", "k_theta", "cost", "peak_pzt2_V", "feasible"} <= set(rows[0])
+    assert len(rows) == 9
+    assert list(rows[0]) == ["lam_theta", "k_theta", "cost", "settle_time_s", "feasible", "peak_motor_V",
+                             "peak_pzt1_V", "peak_pzt2_V", "max_mode1_tip_m", "max_mode2_tip_m"]  # fmt: skip
+    assert float(rows[1]["lam_theta"]) == pytest.approx(np.sqrt(20.0)) and float(rows[1]["k_theta"]) == 0.01
     comp = json.loads((out / "comparison.json").read_text())
     assert comp["grid_points"] == 9 and "gradient_simulations_to_target" in comp
+    assert set(comp["columns"]) == {"paper gains", "grid best", "tuned"}
+    assert set(comp["grid_best_cost"]) == {"gains", "cost", "peak_voltage_V", "settle_time_s", "max_modal_tip_m",
+                                           "feasible"}  # fmt: skip
     assert comp["baseline"]["runs"][0]["n_simulations"] <= 32
     assert (out / "sweep.png").stat().st_size > 0
     assert main([*args, "--format", "npz", "--quiet"]) == 0
     data = np.load(out / "sweep.npz")
     assert data["cost"].shape == (9,)
     assert main([*args[:-1], "bogus:1:2:3"]) == 2
+    assert "sweep leaf name must be one of" in capsys.readouterr().err

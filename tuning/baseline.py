@@ -1,7 +1,8 @@
 """Gradient-free baselines on the same vmapped simulation: CMA-ES and random search.
 
-Both search the tuner's space (``tuning.space.GainSpace``: log-gains in box bounds) and
-evaluate one population per jitted, vmapped call of the same cost as the tuner. They are
+Both search the tuner's space (a ``tuning.space.Space``, e.g. ``tuning.gain_space``: log-gains
+in box bounds) and evaluate one population per jitted, vmapped call of the same cost as the
+tuner. They are
 the reference the gradient tuner is measured against (closed-loop simulations needed to
 reach a target cost), and the tool to use where gradients are useless, e.g. with
 ``sign`` switching.
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +26,7 @@ import jaxflex as jf
 
 from .cost import evaluate
 from .problem import TuningProblem
-from .space import GainSpace
+from .space import Space, smc_gains
 
 METHODS = ("cmaes", "random")
 
@@ -35,8 +37,9 @@ class BaselineResult:
 
     Attributes:
         method: ``"cmaes"`` or ``"random"``.
-        gains: best gains found (``jf.SMCGains``).
-        cost: their cost.
+        controller, reference: the best pair found.
+        theta: its point in the space.
+        cost: its cost.
         n_simulations: closed-loop simulations run.
         simulations_to_target: simulations until the first point with cost <= target
             (None if no target was given or it was not reached).
@@ -44,24 +47,36 @@ class BaselineResult:
     """
 
     method: str
-    gains: jf.SMCGains
+    controller: Any
+    reference: Any
+    theta: np.ndarray
     cost: float
     n_simulations: int
     simulations_to_target: int | None
     best_so_far: list[dict]
 
+    @property
+    def gains(self) -> jf.SMCGains | None:
+        """The best controller's SMC gains (None for a controller without them)."""
+        return smc_gains(self.controller)
 
-def _population_cost(problem: TuningProblem, space: GainSpace):
+
+def _cost(problem: TuningProblem, space: Space, theta: jax.Array) -> jax.Array:
+    controller, reference = space.unflatten(theta)
+    return evaluate(problem, controller, None, reference).cost
+
+
+def _population_cost(problem: TuningProblem, space: Space):
     @jax.jit
     def cost(thetas):
-        return jax.vmap(lambda th: evaluate(problem, space.gains(th))["cost"])(thetas)
+        return jax.vmap(lambda th: _cost(problem, space, th))(thetas)
 
     return cost
 
 
 def search(
     problem: TuningProblem,
-    space: GainSpace,
+    space: Space,
     *,
     method: str = "cmaes",
     budget: int = 2000,
@@ -90,6 +105,8 @@ def search(
     if not (sigma0 > 0 and math.isfinite(sigma0)):
         raise ValueError(f"sigma0 must be > 0, got {sigma0!r}")
     n = space.n_params
+    if n < 1:
+        raise ValueError("baseline: the space selects no free entry")
     lam_pop = popsize or (4 + int(3 * math.log(n)) if method == "cmaes" else 16)
     if lam_pop < 2:
         raise ValueError(f"popsize must be >= 2, got {lam_pop}")
@@ -159,9 +176,12 @@ def search(
         bar.close()
     if best_theta is None:
         raise ValueError(f"baseline budget {budget} is smaller than one population ({lam_pop})")
+    controller, reference = space.unflatten(jnp.asarray(best_theta))
     return BaselineResult(
         method=method,
-        gains=space.gains(jnp.asarray(best_theta)),
+        controller=controller,
+        reference=reference,
+        theta=best_theta,
         cost=best_cost,
         n_simulations=n_sims,
         simulations_to_target=to_target,

@@ -35,11 +35,11 @@ import numpy as np
 import jaxflex as jf
 
 from .baseline import METHODS, search
-from .config import initial_gains, load_config, problem_from_config, tuner_kwargs
-from .montecarlo_cli import add_uncertainty_args, uncertainty_from_args
+from .config import load_config, problem_from_config, tuner_kwargs
+from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
 from .report import format_table, plot_history, plot_response, plot_sweep
-from .space import gain_space
-from .sweep import parse_gain_name, sweep
+from .space import gain_space, get_path
+from .sweep import leaf_names, parse_name, sweep
 from .tuner import gains_from_dict, summarize, tune
 
 SUMMARY_KEYS = ("gains", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error", "cost")
@@ -113,7 +113,7 @@ def _check_robust_args(args: argparse.Namespace) -> None:
 
 
 def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncertainty) -> dict:
-    """Pass rates of each gain set on ``n`` plants drawn from ``uncertainty`` with ``jax.random.key(seed)``."""
+    """Pass rates of each controller on ``n`` plants drawn from ``uncertainty`` with ``jax.random.key(seed)``."""
     import jax
 
     from .montecarlo import monte_carlo
@@ -121,8 +121,8 @@ def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncerta
 
     samples = sample(jax.random.key(seed), n, uncertainty)
     out = {"n_samples": n, "seed": seed, "saturate": bool(problem.saturate), "t_final": problem.t_final}
-    for name, gains in columns.items():
-        res = monte_carlo(gains, samples, problem, progress=False, batch_size=min(batch_size, n + 1))
+    for name, controller in columns.items():
+        res = monte_carlo(controller, samples, problem, progress=False, batch_size=min(batch_size, n + 1))
         f = res.summary["failures"]
         out[name] = {
             "pass_rate": res.pass_rate,
@@ -158,10 +158,9 @@ def _run_tune(args: argparse.Namespace) -> int:
         kwargs["optimizer"] = args.optimizer
     if args.tune_eps:
         kwargs["tune_eps"] = True
-    problem = problem_from_config(cfg)
+    problem = problem_from_config(cfg)  # its controller starts at the config's initial gains
     if args.robust is not None:
         return _run_robust(args, cfg, problem, kwargs, t0)
-    init = initial_gains(cfg, problem)
     out = pathlib.Path(args.out)
     if args.resume and not (out / "checkpoint.json").exists():
         raise ValueError(f"--resume: no checkpoint at {out / 'checkpoint.json'}")
@@ -171,8 +170,8 @@ def _run_tune(args: argparse.Namespace) -> int:
         f"{kwargs['iterations']} iterations"
     )
     t_setup = time.perf_counter() - t0
-    result = tune(problem, init, checkpoint_path=out / "checkpoint.json", resume=args.resume,
-                  progress=not args.quiet, **kwargs)  # fmt: skip
+    result = tune(problem, checkpoint_path=out / "checkpoint.json", resume=args.resume, progress=not args.quiet,
+                  **kwargs)  # fmt: skip
     t_after = time.perf_counter()
     s = result.summary
     print(format_table({"paper gains": s["initial"], "tuned": s["tuned"]}, problem.limits))
@@ -184,16 +183,17 @@ def _run_tune(args: argparse.Namespace) -> int:
         print("warning: the tuned gains do NOT keep every commanded voltage within its limit")
     if s["tuned"]["settle_time_s"] is None:
         print("warning: the tuned slew does not settle within the horizon")
-    plot_response(problem, {"paper gains": result.initial_gains, "tuned": result.gains}, out / "response.png")
+    plot_response(problem, {"paper gains": result.initial_controller, "tuned": result.controller}, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
-    tuned = gains_from_dict(s["tuned"]["gains"])
+    tuned = result.gains
     rates = np.maximum(np.asarray(tuned.lam), np.asarray(tuned.k) / np.asarray(tuned.eps))
+    u_limit = problem.limits if problem.saturate else None
     jf.io.atomic_write_json(
         out / "history.json",
         {
             **_history_record(result, s),
             "tuned_max_rate_times_dt": float(np.max(rates) * problem.dt),
-            "tuned_max_stable_dt_s": jf.max_stable_dt(problem.model, problem.decoupling, tuned, problem.switching),
+            "tuned_max_stable_dt_s": jf.max_stable_dt(problem.model, result.controller, u_limit),
         },
     )
     summary = {
@@ -213,8 +213,6 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     from .montecarlo import build_plants
     from .sampling import sample
 
-    problem = nominal_problem.replace(saturate=True)
-    init = initial_gains(cfg, nominal_problem)
     out = pathlib.Path(args.out)
     # The held-out comparison is by pass rate, so the default risk is its soft version.
     risk = args.risk or "pass"
@@ -223,27 +221,29 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     n_holdout = 256 if args.holdout is None else args.holdout
     holdout_seed = args.seed + 1 if args.holdout_seed is None else args.holdout_seed
     print(
-        f"jaxflex tune --robust {args.robust}: slew {cfg['problem']['slew_deg']:g} deg, horizon {problem.t_final:g} s, "
-        f"dt {problem.dt:g} s, saturated plants, limits {problem.limits.tolist()} V, risk {risk}"
+        f"jaxflex tune --robust {args.robust}: slew {cfg['problem']['slew_deg']:g} deg, "
+        f"horizon {nominal_problem.t_final:g} s, dt {nominal_problem.dt:g} s, saturated plants, "
+        f"limits {nominal_problem.limits.tolist()} V, risk {risk}"
         + (f" (alpha {alpha:g})" if risk == "cvar" else "")
         + f", {kwargs['iterations']} iterations, training seed {args.seed}, held-out seed {holdout_seed}"
     )
     uncertainty = uncertainty_from_args(args)
     print(f"  plants drawn from: {_describe_uncertainty(uncertainty)}")
     train = sample(jax.random.key(args.seed), args.robust, uncertainty)
-    plants = build_plants(train.params, int(cfg["problem"]["n_elements"]), problem.model.n_modes)
+    plants = build_plants(train.params, int(cfg["problem"]["n_elements"]), nominal_problem.model.n_modes)
     quiet = args.quiet
     t_nom = time.perf_counter()
     # The nominal job as `jaxflex tune` runs it (saturation as configured: where the commanded
     # voltages stay within the limits it never acts), then the robust job from its gains.
-    nominal = tune(nominal_problem, init, checkpoint_path=out / "checkpoint_nominal.json", progress=not quiet,
-                   **kwargs)  # fmt: skip
+    nominal = tune(nominal_problem, checkpoint_path=out / "checkpoint_nominal.json", progress=not quiet, **kwargs)
     t_rob = time.perf_counter()
-    result = tune(problem, nominal.gains, plants=plants, risk=risk, cvar_alpha=alpha, chunk_size=chunk,
+    problem = nominal_problem.replace(saturate=True, controller=nominal.controller, reference=nominal.reference)
+    result = tune(problem, plants=plants, risk=risk, cvar_alpha=alpha, chunk_size=chunk,
                   checkpoint_path=out / "checkpoint.json", progress=not quiet, **kwargs)  # fmt: skip
     t_after = time.perf_counter()
     s, sn = result.summary, nominal.summary
-    columns = {"start gains": nominal.initial_gains, "nominal-tuned": nominal.gains, "robust-tuned": result.gains}
+    columns = {"start gains": nominal.initial_controller, "nominal-tuned": nominal.controller,
+               "robust-tuned": result.controller}  # fmt: skip
     holdout = _holdout(problem, columns, n_holdout, holdout_seed, 1024, uncertainty)
     table = {"start gains": sn["initial"], "nominal-tuned": sn["tuned"], "robust-tuned": s["tuned"]}
     print("on the nominal plant (saturated for the robust-tuned column):")
@@ -292,12 +292,12 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     return 0
 
 
-def _axis(spec: str, n_channels: int) -> tuple[str, np.ndarray]:
+def _axis(spec: str, controller) -> tuple[str, np.ndarray]:
     parts = spec.split(":")
     if len(parts) not in (4, 5):
         raise ValueError(f"sweep axis must be NAME:LOW:HIGH:N[:lin], got {spec!r}")
     name = parts[0]
-    parse_gain_name(name, n_channels)
+    parse_name(name, controller)
     try:
         lo, hi, n = float(parts[1]), float(parts[2]), int(parts[3])
     except ValueError:
@@ -323,8 +323,9 @@ def _run_sweep(args: argparse.Namespace) -> int:
     if args.baseline != "none" and args.baseline_budget < 1:
         raise ValueError(f"--baseline-budget must be >= 1, got {args.baseline_budget}")
     problem = problem_from_config(cfg)
-    x = _axis(args.x, problem.n_channels)
-    y = _axis(args.y, problem.n_channels)
+    base = problem.controller  # the config's initial gains
+    x = _axis(args.x, base)
+    y = _axis(args.y, base)
     tuned_dir = pathlib.Path(args.tuned) if args.tuned else None
     tuned_summary = history = None
     if tuned_dir is not None:
@@ -333,7 +334,6 @@ def _run_sweep(args: argparse.Namespace) -> int:
             history = json.loads((tuned_dir / "history.json").read_text())["history"]
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             raise ValueError(f"--tuned {tuned_dir}: cannot read summary.json and history.json ({exc})") from None
-    base = initial_gains(cfg, problem)
     out = pathlib.Path(args.out)
     n_pts = x[1].size * y[1].size
     print(f"jaxflex sweep: {x[0]} x {y[0]}, {n_pts} closed-loop simulations at dt {problem.dt:g} s")
@@ -351,13 +351,15 @@ def _run_sweep(args: argparse.Namespace) -> int:
         marks["grid best (feasible, settle)"] = _coords(res, i_settle)
     columns = {"paper gains": summarize(problem, base)}
     if i_settle is not None:
-        columns["grid best"] = summarize(problem, _gains_at(res, i_settle))
+        columns["grid best"] = summarize(problem, res.controller(i_settle))
     if tuned_summary is not None:
-        tuned = gains_from_dict(tuned_summary["tuned"]["gains"])
+        try:
+            tuned = base.replace(gains=gains_from_dict(tuned_summary["tuned"]["gains"], dtype=base.gains.lam.dtype))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"--tuned {tuned_dir}: summary.json holds no tuned SMC gains ({exc})") from None
         columns["tuned"] = summarize(problem, tuned)
-        xk, xi = parse_gain_name(x[0], problem.n_channels)
-        yk, yi = parse_gain_name(y[0], problem.n_channels)
-        marks["tuned"] = (float(np.asarray(getattr(tuned, xk))[xi]), float(np.asarray(getattr(tuned, yk))[yi]))
+        names = leaf_names(tuned)
+        marks["tuned"] = tuple(_entry(tuned, *names[n]) for n in (x[0], y[0]))
     plot_sweep(res, out / "sweep.png", marks=marks)
     print(format_table(columns, problem.limits))
 
@@ -405,8 +407,8 @@ def _space_kwargs(cfg: dict) -> dict:
     return {k: kwargs[k] for k in ("free_lam", "free_k", "tune_eps", "lam_bounds", "k_span")}
 
 
-def _gains_at(res, index: int) -> jf.SMCGains:
-    return jf.SMCGains.create(*(np.asarray(getattr(res.gains, n))[index] for n in ("lam", "k", "eps")))
+def _entry(controller, parts: tuple[str, ...], index: int) -> float:
+    return float(np.asarray(get_path(controller, parts)).ravel()[index])
 
 
 def _coords(res, index: int) -> tuple[float, float]:

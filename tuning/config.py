@@ -190,7 +190,8 @@ def load_config(path: str | pathlib.Path | None) -> dict:
 
 
 def problem_from_config(cfg: dict) -> TuningProblem:
-    """The ``TuningProblem`` of a validated config."""
+    """The ``TuningProblem`` of a validated config; its controller (``jf.DecoupledSMC``) starts
+    at the config's initial gains (``initial_gains``)."""
     p, c, lim = cfg["problem"], cfg["cost"], cfg["limits"]
     weights = CostWeights(
         settle=c["w_settle"],
@@ -199,12 +200,11 @@ def problem_from_config(cfg: dict) -> TuningProblem:
         voltage=c["w_voltage"],
         effort=c["w_effort"],
         chatter=c["w_chatter"],
-        settle_tol=c["settle_tol"],
         settle_width=c["settle_width"],
         vib_scale_m=c["vib_scale_mm"] * 1e-3,
         voltage_margin=c["voltage_margin"],
     )
-    return default_problem(
+    problem = default_problem(
         slew_deg=p["slew_deg"],
         modal_setpoints_m=[x * 1e-3 for x in p["modal_setpoints_mm"]],
         n_elements=p["n_elements"],
@@ -213,11 +213,15 @@ def problem_from_config(cfg: dict) -> TuningProblem:
         switching=p["switching"],
         u_limit=tuple([lim["motor_V"], *lim["pzt_V"]]),
         weights=weights,
+        spec=jf.Spec(settle_tol=c["settle_tol"]),
         eps_rule=p["eps_rule"],
         eps_rate=p["eps_rate"],
         eps_courant=p["eps_courant"],
         saturate=p["saturate"],
     )
+    problem = problem.replace(controller=problem.controller.replace(gains=initial_gains(cfg, problem)))
+    problem.validate()
+    return problem
 
 
 def initial_gains(cfg: dict, problem: TuningProblem) -> jf.SMCGains:
@@ -225,7 +229,7 @@ def initial_gains(cfg: dict, problem: TuningProblem) -> jf.SMCGains:
     ini = cfg["initial"]
     k = jnp.asarray(ini["k"], dtype=float)
     eps = problem.eps_for(k) if ini["eps"] is None or problem.eps_rule != "fixed" else jnp.asarray(ini["eps"])
-    return jf.SMCGains.create(ini["lam"], k, eps)
+    return jf.SMCGains.create(ini["lam"], k, eps, dtype=jnp.result_type(problem.model.A))
 
 
 def tuner_kwargs(cfg: dict) -> dict:

@@ -32,6 +32,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import jaxflex as jf
 
@@ -116,11 +117,28 @@ def _time_mean(x: jax.Array) -> jax.Array:
     return (jnp.sum(x, axis=0) - 0.5 * (x[0] + x[-1])) / (x.shape[0] - 1)
 
 
-def cost_terms(problem: TuningProblem, traj: jf.Trajectory) -> CostTerms:
-    """The dimensionless cost terms of a trajectory (see the module docstring)."""
+def fixed_slew(problem: TuningProblem, reference: Any = None) -> float | None:
+    """The joint move r_1(T) [m] of a reference whose leaves are concrete (not being tuned), else None.
+
+    The cost then divides by this constant (as ``problem.slew``), which keeps the compiled
+    cost, and the tuner's path, to the bit of a cost written for a fixed set-point; a traced
+    reference gets the traced ``jf.slew`` of its trajectory.
+    """
+    ref = jf.as_reference(problem.reference if reference is None else reference)
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(ref)):
+        return None
+    r = ref(jnp.asarray(problem.t_final, dtype=jnp.result_type(problem.model.A)))[0]
+    return float(np.asarray(r)[0])  # from rest at zero: y_1(0) = 0
+
+
+def cost_terms(problem: TuningProblem, traj: jf.Trajectory, slew: Any = None) -> CostTerms:
+    """The dimensionless cost terms of a trajectory (see the module docstring).
+
+    ``slew``: the joint move [m] (default ``jf.slew(traj)``, traced; see ``fixed_slew``).
+    """
     w = problem.weights
     limits = jnp.asarray(problem.limits, dtype=traj.u.dtype)
-    slew = jf.slew(traj)  # traced: the reference's leaves may be tuned
+    slew = jf.slew(traj) if slew is None else slew
     e_rel = (traj.y[:, 0] - traj.r[:, 0]) / slew
     modal = (traj.y[:, 1:] - traj.r[:, 1:]) / w.vib_scale_m
     u_rel = traj.u / limits[None, :]
@@ -166,10 +184,12 @@ def evaluate(
     never settled); ``feasible`` means every commanded voltage within its limit.
     """
     traj = simulate_response(problem, controller, plant, reference)
-    terms = cost_terms(problem, traj)
+    slew = fixed_slew(problem, reference)
+    slew = jf.slew(traj) if slew is None else slew
+    terms = cost_terms(problem, traj, slew)
     metrics = jf.trajectory_metrics(traj, problem.spec.settle_tol)
     spec = problem.resolved_spec
-    margin = spec.margin(metrics, jf.slew(traj))
+    margin = spec.margin(metrics, slew)
     limits = jnp.asarray(problem.limits, dtype=metrics.peak_voltage_V.dtype)
     return Evaluation(
         cost=total_cost(problem, terms),

@@ -10,9 +10,10 @@ import numpy as np
 
 import jaxflex as jf
 
-from .cost import simulate_gains
+from .cost import simulate_response
 from .problem import TuningProblem
-from .sweep import SweepResult, parse_gain_name
+from .space import as_controller
+from .sweep import SweepResult, axis_label
 
 
 def _fmt_settle(s: float | None) -> str:
@@ -36,8 +37,9 @@ def format_table(columns: dict[str, dict], limits: Any) -> str:
         rows.append((f"peak mode {i + 1} tip [m]", [f"{c['max_modal_tip_m'][i]:.3g}" for c in columns.values()]))
     rows.append(("cost", [f"{c['cost']:.5g}" for c in columns.values()]))
     rows.append(("within limits", ["yes" if c["feasible"] else "NO" for c in columns.values()]))
-    rows.append(("lambda [1/s]", [" ".join(f"{x:.4g}" for x in c["gains"]["lam"]) for c in columns.values()]))
-    rows.append(("k [m/s^2]", [" ".join(f"{x:.4g}" for x in c["gains"]["k"]) for c in columns.values()]))
+    if all("gains" in c for c in columns.values()):
+        rows.append(("lambda [1/s]", [" ".join(f"{x:.4g}" for x in c["gains"]["lam"]) for c in columns.values()]))
+        rows.append(("k [m/s^2]", [" ".join(f"{x:.4g}" for x in c["gains"]["k"]) for c in columns.values()]))
     w0 = max(len(r[0]) for r in rows)
     widths = [max(len(r[1][j]) for r in rows) for j in range(len(names))]
     lines = []
@@ -47,9 +49,13 @@ def format_table(columns: dict[str, dict], limits: Any) -> str:
 
 
 def plot_response(
-    problem: TuningProblem, responses: dict[str, jf.SMCGains], path: str | pathlib.Path, *, every: int | None = None
+    problem: TuningProblem, responses: dict[str, Any], path: str | pathlib.Path, *, every: int | None = None
 ) -> None:
-    """Angle, modal tip contributions and the commanded voltages (limits dashed) per gain set."""
+    """Angle, modal tip contributions and the commanded voltages (limits dashed) per column.
+
+    ``responses`` maps a title to a controller, a ``jf.SMCGains`` (the problem's controller
+    with those gains) or a ``(controller, reference)`` pair.
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -59,13 +65,14 @@ def plot_response(
     limits = problem.limits
     n_in = limits.shape[0]
     fig, axes = plt.subplots(2 + n_in, len(responses), figsize=(5.5 * len(responses), 2.0 * (2 + n_in)), squeeze=False)
-    for col, (title, gains) in enumerate(responses.items()):
-        traj = simulate_gains(problem, gains)
+    for col, (title, entry) in enumerate(responses.items()):
+        controller, reference = entry if isinstance(entry, tuple) else (entry, None)
+        traj = simulate_response(problem, as_controller(problem, controller), reference=reference)
         t = np.asarray(traj.t)[::every]
         y = np.asarray(traj.y)[::every]
         u = np.asarray(traj.u)[::every]
         theta = np.degrees(y[:, 0] / float(np.asarray(problem.model.length)))
-        target = math.degrees(problem.slew / float(np.asarray(problem.model.length)))
+        target = math.degrees(float(np.asarray(traj.r)[-1, 0]) / float(np.asarray(problem.model.length)))
         ax = axes[0, col]
         ax.plot(t, theta)
         ax.axhline(target, color="k", lw=0.6, ls=":")
@@ -135,8 +142,8 @@ def plot_sweep(
             ax.contour(X, Y, res.feasible.astype(float), levels=[0.5], colors="w", linewidths=1.5)
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel(_axis_label(res.x_name))
-        ax.set_ylabel(_axis_label(res.y_name))
+        ax.set_xlabel(axis_label(res.x_name))
+        ax.set_ylabel(axis_label(res.y_name))
         ax.set_title(title + " (white: voltage limits boundary)")
         for (label, (mx, my)), style in zip((marks or {}).items(), ("r*", "wo", "m^", "cs")):
             ax.plot([mx], [my], style, ms=10, mec="k", label=label)
@@ -145,11 +152,3 @@ def plot_sweep(
     fig.tight_layout()
     jf.io.atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
-
-
-def _axis_label(name: str | None) -> str:
-    if name is None:
-        return ""
-    kind, _ = parse_gain_name(name, 5)
-    unit = {"lam": "1/s", "k": "m/s^2", "eps": "m/s"}[kind]
-    return f"{name} [{unit}]"

@@ -1,18 +1,30 @@
-"""The search space of the tuner: positive gains in log space, a mask, bounds and the ε rule.
+"""The tuner's search space: a selection of the controller's and the reference's leaves.
 
-The free parameters form one flat vector θ of natural logarithms: log λ_i and log k_i of
-every free channel and, when ε is tuned, the log switching rate log(k_i / ε_i). Fixed
-entries keep the values of the base gains. θ is clipped to box bounds after every step,
-which is also what keeps RK4 stable under tracing: λ and k/ε never exceed
-``TuningProblem.rate_limit()`` (half RK4's limit 2.78 / dt).
+A ``Space`` maps one flat vector θ to a (controller, reference) pair. It is built from the
+pair of a ``TuningProblem`` and a selection of leaves by dotted path, e.g.
+``"controller.gains.lam"``, ``"controller.kp"`` or ``"reference.y"``, each with an optional
+boolean mask of its free entries (the others keep their base values). Positive leaves are
+searched in log space (θ = ln x), the others linearly (θ = x); θ is clipped to box bounds
+after every step. An optional *tie* maps the unflattened pair to the final one (a pure
+function ``tie(controller, reference) -> (controller, reference)``), for example "ε
+follows k by the problem's rule". A tie may itself be a pytree with leaves of its own
+(paths ``"tie.<field>"``): ``SwitchingRate`` holds the switching rates k/ε of a SMC and
+sets ε = k / rate, so the rates, not ε, are searched.
+
+``gain_space`` builds the space of the SMC controllers (``jf.DecoupledSMC``,
+``jf.JointLinearisedSMC``): log λ_i and log k_i of the free channels and, with
+``tune_eps``, the log switching rates log(k_i / ε_i), with the bounds that keep RK4 stable
+under tracing (λ and k/ε at most ``TuningProblem.rate_limit()``, half RK4's limit / dt).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Sequence
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -20,102 +32,405 @@ import jaxflex as jf
 
 from .problem import TuningProblem
 
+ROOTS = ("controller", "reference", "tie")
+"""The roots a leaf path starts from."""
+
+
+# ---------------------------------------------------------------------------------------
+# Paths into pytrees of dataclasses, dicts and sequences.
+
+
+def _split(path: str) -> tuple[str, ...]:
+    parts = tuple(path.split("."))
+    if not path or any(not p for p in parts):
+        raise ValueError(f"space: a leaf path must be dotted names like 'controller.gains.lam', got {path!r}")
+    return parts
+
+
+def _child(node: Any, part: str, where: str) -> Any:
+    if isinstance(node, dict):
+        if part in node:
+            return node[part]
+        raise ValueError(f"space: {where} has no key {part!r} (keys: {', '.join(map(str, node))})")
+    if isinstance(node, (list, tuple)) and not hasattr(node, "_fields") and part.isdigit():
+        if int(part) < len(node):
+            return node[int(part)]
+        raise ValueError(f"space: {where} has {len(node)} entries, got index {part}")
+    if dataclasses.is_dataclass(node) and part in {f.name for f in dataclasses.fields(node)}:
+        return getattr(node, part)
+    if hasattr(node, "_fields") and part in node._fields:
+        return getattr(node, part)
+    known = _field_names(node)
+    hint = f" (fields of {type(node).__name__}: {', '.join(known)})" if known else ""
+    raise ValueError(f"space: {where} has no field {part!r}{hint}")
+
+
+def _field_names(node: Any) -> list[str]:
+    if dataclasses.is_dataclass(node):
+        return [f.name for f in dataclasses.fields(node)]
+    if hasattr(node, "_fields"):
+        return list(node._fields)
+    return []
+
+
+def get_path(root: Any, parts: Sequence[str], where: str = "") -> Any:
+    """The node at ``parts`` below ``root`` (dataclass fields, dict keys, sequence indices)."""
+    node = root
+    for i, part in enumerate(parts):
+        node = _child(node, part, where or ".".join(parts[:i]) or "the root")
+        where = ""
+    return node
+
+
+def set_path(root: Any, parts: Sequence[str], value: Any) -> Any:
+    """A copy of ``root`` with the node at ``parts`` replaced by ``value`` (pure; works on tracers)."""
+    if not parts:
+        return value
+    head, rest = parts[0], parts[1:]
+    if isinstance(root, dict):
+        return {**root, head: set_path(root[head], rest, value)}
+    if hasattr(root, "_fields"):
+        return root._replace(**{head: set_path(getattr(root, head), rest, value)})
+    if isinstance(root, (list, tuple)):
+        items = list(root)
+        items[int(head)] = set_path(items[int(head)], rest, value)
+        return type(root)(items)
+    return dataclasses.replace(root, **{head: set_path(getattr(root, head), rest, value)})
+
+
+def _is_float_leaf(x: Any) -> bool:
+    if isinstance(x, (jax.Array, np.ndarray, np.generic)):
+        return bool(jnp.issubdtype(x.dtype, jnp.floating))
+    return isinstance(x, float)
+
+
+# ---------------------------------------------------------------------------------------
+# Ties.
+
 
 @dataclasses.dataclass(frozen=True)
-class GainSpace:
-    """Map between a flat log-parameter vector θ and ``jf.SMCGains``.
+class EpsFollowsK:
+    """Tie of a SMC controller: ε = ``problem.eps_for(k)`` (the problem's ``eps_rule``)."""
+
+    problem: TuningProblem = dataclasses.field(repr=False)
+
+    def __call__(self, controller: Any, reference: Any) -> tuple[Any, Any]:
+        gains = controller.gains
+        gains = dataclasses.replace(gains, eps=self.problem.eps_for(gains.k))
+        return dataclasses.replace(controller, gains=gains), reference
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SwitchingRate:
+    """Tie of a SMC controller: ε = k / rate, so the switching rates k/ε [1/s] are searched
+    (path ``"tie.rate"``), one per channel."""
+
+    rate: jax.Array
+
+    def __call__(self, controller: Any, reference: Any) -> tuple[Any, Any]:
+        gains = controller.gains
+        gains = dataclasses.replace(gains, eps=gains.k / self.rate)
+        return dataclasses.replace(controller, gains=gains), reference
+
+
+# ---------------------------------------------------------------------------------------
+# The space.
+
+
+@dataclasses.dataclass(frozen=True)
+class Leaf:
+    """One entry of a space's selection.
 
     Attributes:
-        base: gains supplying the fixed entries (and the starting point).
-        free_lam, free_k: which channels' λ and k are optimised (tuples of bools).
-        tune_eps: optimise the switching rate k/ε of every channel with a free k or λ.
-        lo, hi: box bounds on θ (natural logs), shape (n_params,).
-        problem: the problem whose ε rule and step size the space follows.
+        path: dotted path from a root (``controller``, ``reference`` or ``tie``), e.g.
+            ``"controller.gains.k"``, ``"reference.y"``, ``"tie.rate"``.
+        mask: which entries of the leaf are free: a bool or bools of the leaf's shape
+            (``None``: every entry). Fixed entries keep their base values.
+        log: search ln x (``None``: when every free base entry is > 0, else linear).
+        bounds: ``(low, high)`` in the leaf's own units, scalars or arrays of the leaf's
+            shape (``None``: unbounded). In log space a bound of 0 means no lower bound.
+        label: stem of the parameter names (default: the last component of ``path``).
     """
 
-    base: jf.SMCGains
-    free_lam: tuple[bool, ...]
-    free_k: tuple[bool, ...]
-    tune_eps: bool
+    path: str
+    mask: Any = None
+    log: bool | None = None
+    bounds: tuple[Any, Any] | None = None
+    label: str | None = None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Selected:
+    """A resolved ``Leaf``: where its free entries sit in the leaf and in θ."""
+
+    path: str
+    parts: tuple[str, ...]
+    shape: tuple[int, ...]
+    index: np.ndarray  # flat indices of the free entries
+    log: bool
+    names: tuple[str, ...]
     lo: np.ndarray
     hi: np.ndarray
-    problem: TuningProblem
+
+    @property
+    def size(self) -> int:
+        return int(self.index.size)
+
+
+def _entry_suffixes(shape: tuple[int, ...], channels: Sequence[str]) -> list[str]:
+    if not shape:
+        return [""]
+    if len(shape) == 1 and shape[0] <= len(channels):
+        return [f"_{c}" for c in channels[: shape[0]]]
+    return ["_" + "_".join(map(str, np.unravel_index(i, shape))) for i in range(int(np.prod(shape)))]
+
+
+def _as_leaf(entry: Any) -> Leaf:
+    if isinstance(entry, Leaf):
+        return entry
+    if isinstance(entry, str):
+        return Leaf(entry)
+    if isinstance(entry, tuple) and len(entry) == 2 and isinstance(entry[0], str):
+        return Leaf(entry[0], mask=entry[1])
+    raise ValueError(f"space: a selection entry must be a path, (path, mask) or tuning.space.Leaf, got {entry!r}")
+
+
+def _resolve(leaf: Leaf, roots: dict[str, Any], channels: Sequence[str]) -> _Selected:
+    parts = _split(leaf.path)
+    if parts[0] not in roots:
+        known = [r for r in ROOTS if r in roots]
+        raise ValueError(f"space: leaf path {leaf.path!r} must start with one of {known}")
+    value = get_path(roots, parts)
+    if not _is_float_leaf(value):
+        raise ValueError(
+            f"space: {leaf.path} must be a floating-point array leaf, got {type(value).__name__}"
+            + (f" (fields: {', '.join(_field_names(value))})" if _field_names(value) else "")
+        )
+    base = np.asarray(value, dtype=float)
+    shape = base.shape
+    if leaf.mask is None:
+        mask = np.ones(shape, dtype=bool)
+    else:
+        m = np.asarray(leaf.mask)
+        if m.dtype != bool or (m.shape != shape and m.ndim != 0):
+            raise ValueError(
+                f"space: the mask of {leaf.path} must be a bool or bools of shape {shape} (one per entry), "
+                f"got {np.asarray(leaf.mask).tolist()!r}"
+            )
+        mask = np.broadcast_to(m, shape)
+    index = np.flatnonzero(mask.ravel())
+    free = base.ravel()[index]
+    if not np.all(np.isfinite(free)):
+        raise ValueError(f"space: the free entries of {leaf.path} must be finite, got {free.tolist()}")
+    log = bool(np.all(free > 0)) if leaf.log is None else bool(leaf.log)
+    if log and np.any(free <= 0):
+        raise ValueError(f"space: {leaf.path} searched in log space must be > 0, got {free.tolist()}")
+    lo, hi = ((0.0 if log else -math.inf), math.inf) if leaf.bounds is None else leaf.bounds
+    try:
+        lo = np.broadcast_to(np.asarray(lo, dtype=float), shape).ravel()[index]
+        hi = np.broadcast_to(np.asarray(hi, dtype=float), shape).ravel()[index]
+    except ValueError:
+        raise ValueError(f"space: the bounds of {leaf.path} must be scalars or arrays of shape {shape}") from None
+    if np.any(np.isnan(lo) | np.isnan(hi)) or np.any(lo >= hi) or (log and np.any(lo < 0)):
+        valid = "0 <= low < high" if log else "low < high"
+        raise ValueError(
+            f"space: the bounds of {leaf.path} must satisfy {valid}, got low {lo.tolist()}, high {hi.tolist()}"
+        )
+    if log:
+        with np.errstate(divide="ignore"):
+            lo, hi = np.log(lo), np.log(hi)
+    stem = ("log_" if log else "") + (leaf.label or parts[-1])
+    suffixes = _entry_suffixes(shape, channels)
+    names = tuple(stem + suffixes[i] for i in index)
+    return _Selected(leaf.path, parts, shape, index, log, names, lo, hi)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Space:
+    """Map between a flat parameter vector θ and a (controller, reference) pair.
+
+    Build it with ``Space.build(problem, select, tie=...)`` (or ``gain_space`` for the SMC
+    controllers). θ lists the free entries of the selected leaves in selection order, ln x
+    for the leaves searched in log space.
+
+    Attributes:
+        controller, reference: the base pair (fixed entries and the starting point).
+        tie: ``tie(controller, reference) -> (controller, reference)`` applied after
+            unflattening, or ``None``.
+        selected: the resolved selection.
+        lo, hi: box bounds on θ, shape (n_params,).
+    """
+
+    controller: Any
+    reference: Any
+    tie: Callable[[Any, Any], tuple[Any, Any]] | None
+    selected: tuple[_Selected, ...]
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def build(
+        cls,
+        problem: TuningProblem,
+        select: Sequence[Any],
+        *,
+        tie: Callable[[Any, Any], tuple[Any, Any]] | None = None,
+    ) -> Space:
+        """The space of ``select`` around ``problem.controller`` and ``problem.reference``.
+
+        Args:
+            problem: supplies the base pair and the channel names of the parameter names.
+            select: leaf paths, ``(path, mask)`` pairs or ``Leaf`` entries, e.g.
+                ``["controller.kp", ("reference.y", [False, True, True])]``.
+            tie: an optional pure function (or callable pytree, whose leaves are then
+                selectable as ``"tie.<field>"``) applied after unflattening.
+
+        Raises:
+            ValueError: naming the entry, for a path that does not exist or is not a
+                floating-point leaf, a mask of the wrong shape, log space for a non-positive
+                leaf, bounds with low >= high, or a leaf selected twice.
+        """
+        if isinstance(select, (str, Leaf)):
+            select = [select]
+        roots = {"controller": problem.controller, "reference": problem.reference}
+        if tie is not None:
+            if not callable(tie):
+                raise ValueError(f"space: tie must be callable (controller, reference) -> pair, got {tie!r}")
+            roots["tie"] = tie
+        channels = problem.channel_names()
+        selected = []
+        for entry in select:
+            sel = _resolve(_as_leaf(entry), roots, channels)
+            if any(s.parts == sel.parts for s in selected):
+                raise ValueError(f"space: {sel.path} is selected twice")
+            selected.append(sel)
+        names = [n for s in selected for n in s.names]
+        if len(set(names)) != len(names):
+            raise ValueError(f"space: parameter names must be unique, got {names} (give the leaves labels)")
+        lo = np.concatenate([s.lo for s in selected]) if selected else np.zeros(0)
+        hi = np.concatenate([s.hi for s in selected]) if selected else np.zeros(0)
+        return cls(problem.controller, problem.reference, tie, tuple(selected), lo, hi)
 
     @property
     def n_params(self) -> int:
         return int(self.lo.shape[0])
 
+    @property
+    def paths(self) -> tuple[str, ...]:
+        return tuple(s.path for s in self.selected)
+
     def names(self) -> list[str]:
-        """Parameter names in θ order, e.g. ``log_lam_theta``, ``log_k_a1``, ``log_rate_a2``."""
-        ch = self.problem.channel_names()
-        out = [f"log_lam_{c}" for c, f in zip(ch, self.free_lam) if f]
-        out += [f"log_k_{c}" for c, f in zip(ch, self.free_k) if f]
-        if self.tune_eps:
-            out += [f"log_rate_{c}" for c in ch]
-        return out
+        """Parameter names in θ order, e.g. ``log_lam_theta``, ``log_k_a1``, ``log_rate_a2``, ``y_a1``."""
+        return [n for s in self.selected for n in s.names]
 
-    def base_rates(self) -> np.ndarray:
-        """k/ε [1/s] per channel at the base gains: their own ε when ε is tuned (a tuning
-        run continued from tuned gains starts where they are), else the ε rule's."""
-        eps = self.base.eps if self.tune_eps else self.base_eps()
-        return np.asarray(self.base.k, dtype=float) / np.asarray(eps, dtype=float)
+    def _roots(self) -> dict[str, Any]:
+        roots = {"controller": self.controller, "reference": self.reference}
+        if self.tie is not None:
+            roots["tie"] = self.tie
+        return roots
 
-    def base_eps(self) -> np.ndarray:
-        if self.problem.eps_rule == "fixed":
-            return np.asarray(self.base.eps, dtype=float)
-        return np.asarray(self.problem.eps_for(np.asarray(self.base.k, dtype=float)))
+    def flatten(self) -> np.ndarray:
+        """θ of the base values (not clipped)."""
+        roots = self._roots()
+        parts = []
+        for s in self.selected:
+            x = np.asarray(get_path(roots, s.parts), dtype=float).ravel()[s.index]
+            parts.append(np.log(x) if s.log else x)
+        return np.concatenate(parts) if parts else np.zeros(0)
 
-    def initial(self) -> jnp.ndarray:
-        """θ of the base gains (clipped into the bounds)."""
-        lam = np.log(np.asarray(self.base.lam, dtype=float))
-        k = np.log(np.asarray(self.base.k, dtype=float))
-        parts = [lam[list(self.free_lam)], k[list(self.free_k)]]
-        if self.tune_eps:
-            parts.append(np.log(self.base_rates()))
-        theta = np.concatenate(parts) if parts else np.zeros(0)
-        return jnp.asarray(np.clip(theta, self.lo, self.hi))
+    def initial(self) -> jax.Array:
+        """θ of the base values, clipped into the bounds."""
+        return jnp.asarray(np.clip(self.flatten(), self.lo, self.hi))
 
-    def clip(self, theta: jnp.ndarray) -> jnp.ndarray:
+    def clip(self, theta: jax.Array) -> jax.Array:
         return jnp.clip(theta, jnp.asarray(self.lo), jnp.asarray(self.hi))
 
-    def gains(self, theta: jnp.ndarray) -> jf.SMCGains:
-        """The ``SMCGains`` of θ (pure JAX; works under jit, grad and vmap over θ)."""
-        n = self.problem.n_channels
-        free_lam = np.flatnonzero(self.free_lam)
-        free_k = np.flatnonzero(self.free_k)
+    def unflatten(self, theta: jax.Array) -> tuple[Any, Any]:
+        """The (controller, reference) of θ (pure JAX: works under jit, grad and vmap over θ)."""
+        roots = self._roots()
         i = 0
-        lam = jnp.asarray(self.base.lam)
-        k = jnp.asarray(self.base.k)
-        if free_lam.size:
-            lam = lam.at[free_lam].set(jnp.exp(theta[i : i + free_lam.size]))
-            i += free_lam.size
-        if free_k.size:
-            k = k.at[free_k].set(jnp.exp(theta[i : i + free_k.size]))
-            i += free_k.size
-        if self.tune_eps:
-            eps = k / jnp.exp(theta[i : i + n])
-        elif self.problem.eps_rule == "fixed":
-            eps = jnp.asarray(self.base.eps)
-        else:
-            eps = self.problem.eps_for(k)
-        return jf.SMCGains(lam=lam, k=k, eps=eps)
+        for s in self.selected:
+            base = jnp.asarray(get_path(roots, s.parts))
+            x = theta[i : i + s.size]
+            i += s.size
+            x = jnp.exp(x) if s.log else x
+            new = base.ravel().at[s.index].set(x.astype(base.dtype)).reshape(s.shape)
+            roots = set_path(roots, s.parts, new)
+        controller, reference = roots["controller"], roots["reference"]
+        if self.tie is not None:
+            controller, reference = roots["tie"](controller, reference)
+        return controller, reference
+
+    def values(self, theta: Any) -> dict[str, float]:
+        """``{name: value}`` of θ in the leaves' own units: exp of the log entries, named
+        without their ``log_`` prefix (``{"lam_theta": 10.0, ...}``)."""
+        theta = np.asarray(theta, dtype=float)
+        out, i = {}, 0
+        for s in self.selected:
+            x = theta[i : i + s.size]
+            i += s.size
+            names = [n.removeprefix("log_") for n in s.names] if s.log else s.names
+            out.update(zip(names, (np.exp(x) if s.log else x).tolist()))
+        return out
+
+
+# ---------------------------------------------------------------------------------------
+# The SMC convenience builder.
+
+
+def as_controller(problem: TuningProblem, base: Any = None) -> Any:
+    """``base`` as a controller: ``problem.controller`` (None), itself (a controller), or
+    ``problem.controller`` with ``base`` as its gains (a ``jf.SMCGains``)."""
+    if base is None:
+        return problem.controller
+    if isinstance(base, jf.SMCGains):
+        if not isinstance(getattr(problem.controller, "gains", None), jf.SMCGains):
+            raise ValueError(
+                f"gains given, but problem.controller ({type(problem.controller).__name__}) has no SMC gains"
+            )
+        return dataclasses.replace(problem.controller, gains=base)
+    if not callable(base):
+        raise ValueError(f"expected a jf.Controller or jf.SMCGains, got {type(base).__name__}")
+    return base
+
+
+def smc_gains(controller: Any) -> jf.SMCGains | None:
+    """The controller's ``jf.SMCGains`` (``controller.gains``), or None if it has none."""
+    gains = getattr(controller, "gains", None)
+    return gains if isinstance(gains, jf.SMCGains) else None
+
+
+def _mask(name: str, m: Any, n: int) -> np.ndarray:
+    arr = np.asarray(m)
+    if arr.dtype.kind in "iu" and np.all((arr == 0) | (arr == 1)):
+        arr = arr.astype(bool)
+    if arr.dtype != bool or arr.shape not in ((), (n,)):
+        raise ValueError(f"tuner.{name} must be a bool or {n} bools (one per channel), got {m!r}")
+    return np.broadcast_to(arr, (n,)).copy()
 
 
 def gain_space(
     problem: TuningProblem,
-    base: jf.SMCGains,
+    base: Any = None,
     *,
     free_lam: Any = True,
     free_k: Any = True,
     tune_eps: bool = False,
     lam_bounds: tuple[float, float] = (1e-3, math.inf),
     k_span: float = 1e6,
-) -> GainSpace:
-    """Build the search space around ``base`` gains.
+) -> Space:
+    """The search space of a SMC controller's gains around ``base``.
+
+    θ is [log λ of the free channels, log k of the free channels] and, with ``tune_eps``,
+    the log switching rate log(k_i / ε_i) of every channel (``SwitchingRate``, starting at
+    the base gains' own ε). Otherwise ε follows k by the problem's ``eps_rule`` (a tie),
+    or keeps its base values (``"fixed"``).
 
     Args:
         problem: the tuning problem (its dt bounds the rates, its ε rule gives ε).
-        base: starting gains; fixed entries keep their values.
+        base: the starting controller or its ``jf.SMCGains`` (default ``problem.controller``);
+            it must have ``jf.SMCGains`` as ``gains`` (``jf.DecoupledSMC``, ``jf.JointLinearisedSMC``).
         free_lam, free_k: a bool or one bool per channel (True: optimised).
         tune_eps: also optimise the switching rate k/ε per channel.
         lam_bounds: bounds on λ [1/s]; the upper one is capped at ``problem.rate_limit()``.
@@ -125,47 +440,48 @@ def gain_space(
         ValueError: naming the setting, for masks of the wrong length, bad bounds, or base
             gains outside the region where RK4 is stable at ``problem.dt``.
     """
-    n = problem.n_channels
-    base.validate(n)
-    masks = []
-    for name, m in (("free_lam", free_lam), ("free_k", free_k)):
-        arr = np.broadcast_to(np.asarray(m, dtype=bool), (n,)) if np.ndim(m) == 0 else np.asarray(m, dtype=bool)
-        if arr.shape != (n,):
-            raise ValueError(f"tuner.{name} must be a bool or {n} bools (one per channel), got {m!r}")
-        masks.append(tuple(bool(x) for x in arr))
+    controller = as_controller(problem, base)
+    gains = smc_gains(controller)
+    if gains is None:
+        raise ValueError(
+            f"gain_space needs a SMC controller (controller.gains a jf.SMCGains), got {type(controller).__name__}: "
+            "build a tuning.space.Space of its leaves instead"
+        )
+    n = int(np.shape(gains.lam)[-1]) if np.ndim(gains.lam) else 1
+    gains.validate(n)
+    free = [_mask("free_lam", free_lam, n), _mask("free_k", free_k, n)]
     rate_max = problem.rate_limit()
     lam_lo, lam_hi = float(lam_bounds[0]), min(float(lam_bounds[1]), rate_max)
     if not (0.0 < lam_lo < lam_hi):
         raise ValueError(f"tuner.lam_bounds must satisfy 0 < low < high <= {rate_max:.4g} 1/s, got {lam_bounds}")
     if not (k_span > 1.0 and math.isfinite(k_span)):
         raise ValueError(f"tuner.k_span must be a finite factor > 1, got {k_span!r}")
-    lam0 = np.asarray(base.lam, dtype=float)
-    k0 = np.asarray(base.k, dtype=float)
-    space = GainSpace(base, masks[0], masks[1], bool(tune_eps), np.zeros(0), np.zeros(0), problem)
-    rates = space.base_rates()
-    # A relative 1e-9 of slack: gains tuned up to the bound come back with k/eps = bound
-    # up to round-off.
+    lam0 = np.asarray(gains.lam, dtype=float)
+    k0 = np.asarray(gains.k, dtype=float)
+    eps0 = np.asarray(gains.eps, dtype=float)
+    fixed = problem.eps_rule == "fixed"
+    # k/eps at the start: their own eps when eps is tuned (a run continued from tuned gains
+    # starts where they are) or fixed, else the rule's.
+    rates = k0 / (eps0 if (tune_eps or fixed) else np.asarray(problem.eps_for(k0)))
+    switching = getattr(controller, "switching", None)
+    # A relative 1e-9 of slack: gains tuned up to the bound come back with k/eps = bound up to round-off.
     slack = rate_max * (1.0 + 1e-9)
-    if np.any(lam0 > slack) or (problem.switching != "sign" and np.any(rates > slack)):
+    if np.any(lam0 > slack) or (switching != "sign" and np.any(rates > slack)):
         raise ValueError(
             f"initial gains are too fast for dt = {problem.dt:g} s: lambda = {lam0.tolist()} and k/eps = "
             f"{rates.tolist()} 1/s must stay <= {rate_max:.4g} 1/s (half RK4's limit {jf.RK4_STABILITY_LIMIT} / dt)"
         )
-    lo, hi = [], []
-    for i in range(n):
-        if masks[0][i]:
-            lo.append(math.log(lam_lo))
-            hi.append(math.log(lam_hi))
-    for i in range(n):
-        if masks[1][i]:
-            k_hi = k0[i] * k_span
-            if problem.eps_rule == "fixed" and not tune_eps and problem.switching != "sign":
-                # A fixed eps bounds k through the switching rate k/eps.
-                k_hi = min(k_hi, rate_max * float(np.asarray(base.eps)[i]))
-            lo.append(math.log(k0[i] / k_span))
-            hi.append(math.log(max(k_hi, k0[i])))
+    k_hi = k0 * k_span
+    if fixed and not tune_eps and switching != "sign":
+        k_hi = np.minimum(k_hi, rate_max * eps0)  # a fixed eps bounds k through the switching rate k/eps
+    select = [
+        Leaf("controller.gains.lam", mask=free[0], log=True, bounds=(lam_lo, lam_hi)),
+        Leaf("controller.gains.k", mask=free[1], log=True, bounds=(k0 / k_span, np.maximum(k_hi, k0))),
+    ]
+    tie: Any = None
     if tune_eps:
-        for _ in range(n):
-            lo.append(0.0)  # k/eps >= 1 1/s
-            hi.append(math.log(rate_max))
-    return dataclasses.replace(space, lo=np.asarray(lo, dtype=float), hi=np.asarray(hi, dtype=float))
+        tie = SwitchingRate(jnp.asarray(rates, dtype=jnp.result_type(gains.k)))
+        select.append(Leaf("tie.rate", log=True, bounds=(1.0, rate_max)))  # 1 <= k/eps <= rate_max
+    elif not fixed:
+        tie = EpsFollowsK(problem)
+    return Space.build(problem.replace(controller=controller), select, tie=tie)

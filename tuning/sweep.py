@@ -1,13 +1,17 @@
-"""Batched evaluation of many gain sets in one ``vmap``: grids over two gains, or any batch.
+"""Batched evaluation of many controllers in one ``vmap``: grids over two leaves, or any batch.
 
-``sweep`` simulates a grid of two gains (every other gain at its base value) or any batch
-of gain sets, in fixed-size chunks of one jitted, vmapped ``tuning.cost.evaluate`` (so a
-sweep compiles once whatever its size), and returns the cost, the peak commanded
-voltages, the settle time and the feasibility of every point.
+``sweep`` simulates a grid of two controller leaves (every other leaf at its base value)
+or any batch of controllers, in fixed-size chunks of one jitted, vmapped
+``tuning.cost.evaluate`` (so a sweep compiles once whatever its size), and returns the
+cost, the metrics (``jf.Metrics``) and the feasibility of every point.
 
-Gain names are ``<gain>_<channel>``: ``lam_theta``, ``k_theta``, ``eps_theta``, ``lam_a1``,
-``k_a2``, ... When a sweep sets k and the problem's ε rule is not ``"fixed"``, ε follows
-k by that rule, as in the tuner.
+Leaf names are ``<field>_<channel>`` for the entries of a per-channel leaf and ``<field>``
+for a scalar one, with the field's name alone (its last path component, or the dotted path
+below the controller where two fields share a name): for the SMC controllers
+``lam_theta``, ``k_theta``, ``eps_theta``, ``lam_a1``, ``k_a2``, ... (``controller.gains``);
+for a PD law with scalar fields ``kp`` and ``kd``, ``kp`` and ``kd``. When a sweep sets k
+of a SMC and the problem's ε rule is not ``"fixed"``, ε follows k by that rule, as in the
+tuner. Only the swept leaves are batched: the rest of the controller is shared.
 """
 
 from __future__ import annotations
@@ -22,21 +26,104 @@ import numpy as np
 import jaxflex as jf
 
 from .cost import evaluate
-from .problem import TuningProblem
+from .problem import CHANNELS, TuningProblem
+from .space import as_controller, get_path, set_path, smc_gains
 
 GAIN_KINDS = ("lam", "k", "eps")
+UNITS = {"lam": "1/s", "k": "m/s^2", "eps": "m/s"}
+"""Units of the SMC gains, for axis labels."""
 
 
-def parse_gain_name(name: str, n_channels: int) -> tuple[str, int]:
-    """``"k_theta"`` -> ("k", 0), ``"lam_a2"`` -> ("lam", 2). Raises ValueError naming the choices."""
-    from .problem import CHANNELS
+def leaf_names(controller: Any, channels: tuple[str, ...] = CHANNELS) -> dict[str, tuple[tuple[str, ...], int]]:
+    """``{name: (path below the controller, flat index)}`` of every sweepable entry of ``controller``.
 
-    channels = CHANNELS[:n_channels]
-    kind, _, channel = name.partition("_")
-    if kind not in GAIN_KINDS or channel not in channels:
-        valid = [f"{g}_{c}" for g in GAIN_KINDS for c in channels]
-        raise ValueError(f"gain name must be one of {valid}, got {name!r}")
-    return kind, channels.index(channel)
+    Sweepable: floating-point leaves that are scalars (index 0) or 1-D with at most one
+    entry per channel; matrices and longer vectors (feedback gains, model rows) are not.
+    """
+    found = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(controller)[0]:
+        arr = np.asarray(leaf)
+        if arr.dtype.kind != "f" or arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] > len(channels)):
+            continue
+        parts = tuple(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in path)
+        found.append((parts, arr.shape))
+    stems = [parts[-1] for parts, _ in found]
+    out = {}
+    for (parts, shape), stem in zip(found, stems):
+        if stems.count(stem) > 1:
+            stem = ".".join(parts)
+        if not shape:
+            out[stem] = (parts, 0)
+        else:
+            out.update({f"{stem}_{c}": (parts, i) for i, c in enumerate(channels[: shape[0]])})
+    return out
+
+
+def parse_name(name: str, controller: Any, channels: tuple[str, ...] = CHANNELS) -> tuple[tuple[str, ...], int]:
+    """``"k_theta"`` -> (("gains", "k"), 0). Raises ValueError naming the valid names."""
+    names = leaf_names(controller, channels)
+    if name not in names:
+        raise ValueError(f"sweep leaf name must be one of {list(names)}, got {name!r}")
+    return names[name]
+
+
+def axis_label(name: str | None) -> str:
+    """Axis label with the unit of a SMC gain (``"k_theta [m/s^2]"``), else the name."""
+    if name is None:
+        return ""
+    stem = name.rsplit("_", 1)[0] if name.rsplit("_", 1)[-1] in CHANNELS else name
+    return f"{name} [{UNITS[stem]}]" if stem in UNITS else name
+
+
+def _batched(controllers: Any, template: Any) -> tuple[Any, int]:
+    """(in_axes tree: 0 where a leaf has a leading batch axis beyond ``template``'s, else None; batch size)."""
+    c_leaves, c_def = jax.tree_util.tree_flatten(controllers)
+    t_leaves, t_def = jax.tree_util.tree_flatten(template)
+    if c_def != t_def:
+        raise ValueError(
+            f"the batch of controllers must have the structure of problem.controller ({type(template).__name__}), "
+            f"got {type(controllers).__name__}"
+        )
+    axes, sizes = [], set()
+    for c, t in zip(c_leaves, t_leaves):
+        if np.ndim(c) == np.ndim(t) + 1:
+            axes.append(0)
+            sizes.add(int(np.shape(c)[0]))
+        elif np.shape(c) == np.shape(t):
+            axes.append(None)
+        else:
+            raise ValueError(f"a batched controller leaf has shape {np.shape(c)}, expected {np.shape(t)} or (n, ...)")
+    if not sizes:
+        raise ValueError("a batch of controllers needs leaves with a leading batch axis beyond problem.controller's")
+    if len(sizes) != 1:
+        raise ValueError(f"the batched controller leaves must share one leading batch size, got {sorted(sizes)}")
+    return jax.tree_util.tree_unflatten(t_def, axes), sizes.pop()
+
+
+def _same_shapes(a: Any, b: Any) -> bool:
+    a_leaves, a_def = jax.tree_util.tree_flatten(a)
+    b_leaves, b_def = jax.tree_util.tree_flatten(b)
+    return a_def == b_def and all(np.shape(x) == np.shape(y) for x, y in zip(a_leaves, b_leaves))
+
+
+def _take(controllers: Any, axes: Any, idx: Any) -> Any:
+    return jax.tree_util.tree_map(lambda a, ax: a if ax is None else jnp.asarray(a)[idx], controllers, axes,
+                                  is_leaf=lambda x: x is None)  # fmt: skip
+
+
+def _check_batch(problem: TuningProblem, controllers: Any, axes: Any, n: int) -> None:
+    gains = smc_gains(controllers)
+    if gains is not None:
+        for name in GAIN_KINDS:
+            g = np.asarray(getattr(gains, name), dtype=float)
+            if not (np.all(np.isfinite(g)) and np.all(g > 0)):
+                bad = g[~(np.isfinite(g) & (g > 0))]
+                raise ValueError(f"sweep gains.{name} must all be finite and > 0, got {bad.ravel()[:4].tolist()}")
+    full = jax.tree_util.tree_map(
+        lambda a, ax: jnp.broadcast_to(a, (n, *np.shape(a))) if ax is None else a, controllers, axes,
+        is_leaf=lambda x: x is None,
+    )  # fmt: skip
+    jf.check_step_size(problem.model, full, float(problem.dt), problem.limits if problem.saturate else None, batch=True)
 
 
 @dataclasses.dataclass
@@ -44,29 +131,47 @@ class SweepResult:
     """Per-point results of a sweep (NumPy arrays; grids have shape (n_y, n_x)).
 
     Attributes:
-        gains: the evaluated gains, a batched ``jf.SMCGains`` (flattened, n_points).
+        controllers: the evaluated controllers, batched (flattened, n_points) on the leaves
+            of ``axes``.
         cost: total cost (-).
-        peak_voltage_V: peak commanded voltage per input [V], shape (..., n_inputs).
-        settle_time_s: last time outside 1% of the slew [s] (inf: not settled).
-        max_modal_tip_m: peak modal tip contribution per mode [m], shape (..., n_modes).
+        metrics: ``jf.Metrics`` per point (peak voltages [V], settle time [s], ...).
         feasible: every commanded voltage within its limit.
+        axes: the vmap axes of ``controllers`` (0: batched, None: shared).
         x_name, y_name, x_values, y_values: the grid axes (None for a plain batch).
     """
 
-    gains: jf.SMCGains
+    controllers: Any
     cost: np.ndarray
-    peak_voltage_V: np.ndarray
-    settle_time_s: np.ndarray
-    max_modal_tip_m: np.ndarray
+    metrics: jf.Metrics
     feasible: np.ndarray
+    axes: Any = dataclasses.field(default=None, repr=False)
     x_name: str | None = None
     y_name: str | None = None
     x_values: np.ndarray | None = None
     y_values: np.ndarray | None = None
 
+    @property
+    def gains(self) -> jf.SMCGains | None:
+        """The batch's SMC gains (flattened, n_points), if the controllers have them."""
+        return smc_gains(self.controllers)
+
+    @property
+    def peak_voltage_V(self) -> np.ndarray:
+        return self.metrics.peak_voltage_V
+
+    @property
+    def settle_time_s(self) -> np.ndarray:
+        return self.metrics.settle_time_s
+
+    @property
+    def max_modal_tip_m(self) -> np.ndarray:
+        return self.metrics.max_modal_tip_m
+
     def best(self, by: str = "settle", feasible_only: bool = True) -> int | None:
         """Flat index of the best point by ``"settle"`` time or ``"cost"`` (None if none qualifies)."""
-        key = {"settle": self.settle_time_s, "cost": self.cost}[by].ravel().astype(float)
+        if by not in ("settle", "cost"):
+            raise ValueError(f"best(by=...) must be 'settle' or 'cost', got {by!r}")
+        key = (self.settle_time_s if by == "settle" else self.cost).ravel().astype(float)
         ok = np.isfinite(key)
         if feasible_only:
             ok &= self.feasible.ravel()
@@ -74,107 +179,122 @@ class SweepResult:
             return None
         return int(np.flatnonzero(ok)[np.argmin(key[ok])])
 
+    def controller(self, index: int) -> Any:
+        """The controller of the point with flat index ``index``."""
+        return _take(self.controllers, self.axes, index)
+
     def point(self, index: int) -> dict[str, Any]:
-        """Gains and metrics of the point with flat index ``index``."""
-        g = {n: np.asarray(getattr(self.gains, n))[index].tolist() for n in GAIN_KINDS}
+        """Gains (or the swept leaves) and metrics of the point with flat index ``index``."""
+        ctrl = self.controller(index)
+        gains = smc_gains(ctrl)
+        if gains is not None:
+            head = {"gains": {n: np.asarray(getattr(gains, n), dtype=float).tolist() for n in GAIN_KINDS}}
+        else:
+            head = {"leaves": {name: float(np.asarray(get_path(ctrl, parts)).ravel()[i])
+                               for name, (parts, i) in _swept(self).items()}}  # fmt: skip
         settle = float(self.settle_time_s.ravel()[index])
+        pv, mt = self.peak_voltage_V, self.max_modal_tip_m
         return {
-            "gains": g,
+            **head,
             "cost": float(self.cost.ravel()[index]),
-            "peak_voltage_V": self.peak_voltage_V.reshape(-1, self.peak_voltage_V.shape[-1])[index].tolist(),
+            "peak_voltage_V": pv.reshape(-1, pv.shape[-1])[index].tolist(),
             "settle_time_s": settle if np.isfinite(settle) else None,
-            "max_modal_tip_m": self.max_modal_tip_m.reshape(-1, self.max_modal_tip_m.shape[-1])[index].tolist(),
+            "max_modal_tip_m": mt.reshape(-1, mt.shape[-1])[index].tolist(),
             "feasible": bool(self.feasible.ravel()[index]),
         }
 
 
-def _check_batch_stable(problem: TuningProblem, gains: jf.SMCGains) -> None:
-    lam = np.asarray(gains.lam, dtype=float)
-    k, eps = np.asarray(gains.k, dtype=float), np.asarray(gains.eps, dtype=float)
-    if not (np.all(np.isfinite(lam)) and np.all(lam > 0) and np.all(k > 0) and np.all(eps > 0)):
-        raise ValueError("sweep gains must all be finite and > 0")
-    rate = lam.max()
-    if problem.switching != "sign":
-        rate = max(rate, float(np.max(k / eps)))
-    limit = jf.RK4_STABILITY_LIMIT / problem.dt
-    if rate > limit:
-        raise ValueError(
-            f"a sweep point has lambda or k/eps = {rate:.4g} 1/s, beyond RK4's limit {limit:.4g} 1/s at "
-            f"dt = {problem.dt:g} s: narrow the ranges or use a smaller dt"
-        )
-    plant_dt = jf.RK4_STABILITY_LIMIT / float(np.max(np.abs(np.linalg.eigvals(np.asarray(problem.model.A, float)))))
-    if problem.dt > plant_dt:
-        raise ValueError(f"problem.dt = {problem.dt:g} s exceeds the plant's RK4 limit {plant_dt:.4g} s")
+def _swept(res: SweepResult) -> dict[str, tuple[tuple[str, ...], int]]:
+    names = leaf_names(res.controller(0))
+    return {n: names[n] for n in (res.x_name, res.y_name) if n is not None and n in names}
 
 
-def evaluate_batch(problem: TuningProblem, gains: jf.SMCGains, *, chunk: int = 32) -> SweepResult:
-    """Evaluate a batch of gain sets (leading axis on lam, k and eps) in chunks of one vmap."""
-    n = int(np.shape(gains.lam)[0])
-    if n == 0:
-        raise ValueError("the gain batch is empty")
+def evaluate_batch(problem: TuningProblem, controllers: Any, *, chunk: int = 32) -> SweepResult:
+    """Evaluate a batch of controllers in chunks of one vmap.
+
+    ``controllers`` has the structure of ``problem.controller``; a leaf with one more
+    (leading) axis than the problem's is batched, the others are shared. A ``jf.SMCGains``
+    with a leading axis means the problem's controller with that batch of gains. Every
+    point is checked against RK4's step-size limit first (``jf.check_step_size``, batched).
+    """
+    if isinstance(controllers, jf.SMCGains):
+        controllers = as_controller(problem, controllers)
+    axes, n = _batched(controllers, problem.controller)
     if not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    _check_batch_stable(problem, gains)
-    chunk = min(chunk, n)
+    if n == 0:
+        raise ValueError("the batch of controllers is empty")
+    _check_batch(problem, controllers, axes, n)
+    chunk = min(int(chunk), n)
 
     @jax.jit
-    def run(g):
-        out = jax.vmap(lambda gi: evaluate(problem, gi))(g)
-        return {k: out[k] for k in ("cost", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "feasible")}
+    def run(c):
+        ev = jax.vmap(lambda ci: evaluate(problem, ci), in_axes=(axes,))(c)
+        return ev.cost, ev.metrics, ev.feasible
 
-    parts = []
+    costs, metrics, feasible = [], [], []
     for start in range(0, n, chunk):
         idx = np.arange(start, start + chunk) % n  # the last chunk is padded with repeats
-        g = jax.tree_util.tree_map(lambda a, idx=idx: jnp.asarray(a)[idx], gains)
-        out = jax.device_get(run(g))
+        cost, m, ok = jax.device_get(run(_take(controllers, axes, idx)))
         keep = min(chunk, n - start)
-        parts.append({k: np.asarray(v)[:keep] for k, v in out.items()})
-    res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return SweepResult(gains=gains, **res)
+        costs.append(np.asarray(cost)[:keep])
+        metrics.append(jax.tree_util.tree_map(lambda a, keep=keep: np.asarray(a)[:keep], m))
+        feasible.append(np.asarray(ok)[:keep])
+    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *metrics)
+    return SweepResult(controllers, np.concatenate(costs), metrics, np.concatenate(feasible), axes=axes)
 
 
-def grid_gains(
-    problem: TuningProblem, base: jf.SMCGains, x: tuple[str, Any], y: tuple[str, Any]
-) -> tuple[jf.SMCGains, tuple[int, int]]:
-    """A batch of gains on the grid x × y (y slow, x fast) around ``base``."""
-    n = problem.n_channels
+def grid_controllers(
+    problem: TuningProblem, base: Any, x: tuple[str, Any], y: tuple[str, Any]
+) -> tuple[Any, tuple[int, int]]:
+    """A batch of controllers on the grid x × y (y slow, x fast) around ``base``."""
+    base = as_controller(problem, base)
     (xn, xv), (yn, yv) = x, y
-    xk, xi = parse_gain_name(xn, n)
-    yk, yi = parse_gain_name(yn, n)
-    if (xk, xi) == (yk, yi):
-        raise ValueError(f"the two sweep axes must be different gains, got {xn!r} twice")
-    xv = np.asarray(xv, dtype=float)
-    yv = np.asarray(yv, dtype=float)
+    xp, xi = parse_name(xn, base)
+    yp, yi = parse_name(yn, base)
+    if (xp, xi) == (yp, yi):
+        raise ValueError(f"the two sweep axes must be different leaves, got {xn!r} twice")
+    xv, yv = np.asarray(xv, dtype=float), np.asarray(yv, dtype=float)
     for name, v in ((xn, xv), (yn, yv)):
-        if v.ndim != 1 or v.size < 1 or not np.all(np.isfinite(v)) or np.any(v <= 0):
-            raise ValueError(f"sweep values of {name} must be a non-empty 1-D list of positive numbers")
+        if v.ndim != 1 or v.size < 1 or not np.all(np.isfinite(v)):
+            raise ValueError(f"sweep values of {name} must be a non-empty 1-D list of finite numbers, got {v.tolist()}")
     Y, X = np.meshgrid(yv, xv, indexing="ij")
     m = X.size
-    g = {kind: np.tile(np.asarray(getattr(base, kind), dtype=float), (m, 1)) for kind in GAIN_KINDS}
-    g[xk][:, xi] = X.ravel()
-    g[yk][:, yi] = Y.ravel()
-    if problem.eps_rule != "fixed" and "eps" not in (xk, yk):
-        g["eps"] = np.asarray(problem.eps_for(g["k"]))
-    batch = jf.SMCGains(**{kind: jnp.asarray(g[kind]) for kind in GAIN_KINDS})
+    leaves: dict[tuple[str, ...], np.ndarray] = {}
+    for parts, i, values in ((xp, xi, X.ravel()), (yp, yi, Y.ravel())):
+        if parts not in leaves:
+            a = np.asarray(get_path(base, parts), dtype=float)
+            leaves[parts] = np.tile(a.ravel(), (m, 1))
+        leaves[parts][:, i] = values
+    gains = smc_gains(base)
+    eps_path = ("gains", "eps")
+    if gains is not None and problem.eps_rule != "fixed" and eps_path not in leaves:
+        k = leaves.get(("gains", "k"), np.tile(np.asarray(gains.k, dtype=float), (m, 1)))
+        leaves[eps_path] = np.asarray(problem.eps_for(k))
+    batch = base
+    for parts, a in leaves.items():
+        shape = np.shape(get_path(base, parts))
+        dtype = jnp.result_type(get_path(base, parts))
+        batch = set_path(batch, parts, jnp.asarray(a.reshape((m, *shape)), dtype=dtype))
     return batch, (yv.size, xv.size)
 
 
 def sweep(
     problem: TuningProblem,
-    gains: jf.SMCGains,
+    base: Any = None,
     x: tuple[str, Any] | None = None,
     y: tuple[str, Any] | None = None,
     *,
     chunk: int = 32,
 ) -> SweepResult:
-    """Simulate a grid of two gains, or a batch of gain sets, in one vmapped evaluation.
+    """Simulate a grid of two controller leaves, or a batch of controllers, in one vmapped evaluation.
 
     Args:
         problem: the tuning problem (same cost and metrics as the tuner).
-        gains: base gains for a grid (one value per channel), or a batch (leading axis)
-            when ``x`` and ``y`` are None.
-        x, y: ``(name, values)`` of the two swept gains, e.g. ``("lam_theta", np.geomspace(0.05, 5, 40))``
-            (λ in 1/s, k in m/s², ε in m/s).
+        base: for a grid, the base controller or its ``jf.SMCGains`` (default
+            ``problem.controller``); without ``x`` and ``y``, a batch (see ``evaluate_batch``).
+        x, y: ``(name, values)`` of the two swept leaves, e.g. ``("lam_theta", np.geomspace(0.05, 5, 40))``
+            (λ in 1/s, k in m/s², ε in m/s; names as in ``leaf_names``).
         chunk: points per vmapped call (memory: about 6 MB per point at 40 000 steps).
 
     Returns:
@@ -185,25 +305,25 @@ def sweep(
         >>> res.settle_time_s.shape  # (2, 2)
     """
     if (x is None) != (y is None):
-        raise ValueError("give both sweep axes x and y, or neither (a batch of gains)")
+        raise ValueError("give both sweep axes x and y, or neither (a batch of controllers)")
     if x is None:
-        if np.ndim(gains.lam) != 2:
-            raise ValueError("without x and y, gains must be a batch with a leading axis")
-        return evaluate_batch(problem, gains, chunk=chunk)
-    if np.ndim(gains.lam) != 1:
-        raise ValueError("for a grid sweep, gains must be one gain set (the base values)")
-    batch, shape = grid_gains(problem, gains, x, y)
+        if base is None:
+            raise ValueError("without x and y, give a batch of controllers (leaves with a leading axis)")
+        return evaluate_batch(problem, base, chunk=chunk)
+    ctrl = as_controller(problem, base)
+    if not _same_shapes(ctrl, problem.controller):
+        raise ValueError("for a grid sweep, base must be one controller (or gain set) shaped like problem.controller, "
+                         "not a batch")  # fmt: skip
+    batch, shape = grid_controllers(problem, ctrl, x, y)
     res = evaluate_batch(problem, batch, chunk=chunk)
 
     def grid(a):
-        return a.reshape(shape + a.shape[1:])
+        return np.asarray(a).reshape(shape + np.shape(a)[1:])
 
-    return SweepResult(
-        gains=batch,
+    return dataclasses.replace(
+        res,
         cost=grid(res.cost),
-        peak_voltage_V=grid(res.peak_voltage_V),
-        settle_time_s=grid(res.settle_time_s),
-        max_modal_tip_m=grid(res.max_modal_tip_m),
+        metrics=jax.tree_util.tree_map(grid, res.metrics),
         feasible=grid(res.feasible),
         x_name=x[0],
         y_name=y[0],
