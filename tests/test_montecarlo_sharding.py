@@ -23,19 +23,23 @@ SCRIPT = textwrap.dedent(
 
     import jaxflex as jf
     from tuning import montecarlo as mc
+    from tuning.montecarlo import batch
     from tuning.problem import default_problem
     from tuning.sampling import Uncertainty, sample
 
     assert len(jax.devices()) == 4, jax.devices()
     problem = default_problem(t_final=0.5, dt=1e-3)
     gains = jf.SMCGains.create([10.0] * 3, [10.0, 0.1, 0.01], [0.1, 1e-3, 1e-4])
+    ctrl = jf.DecoupledSMC.build(problem.model, gains)
     samples = sample(jax.random.key(11), 15, Uncertainty(relative={"J_m": 0.1}, patch_shift_m=0.0))
-    one = mc.monte_carlo(gains, samples, problem, devices=1, batch_size=4, progress=False)
-    four = mc.monte_carlo(gains, samples, problem, devices=4, batch_size=4, progress=False)
-    # The default spreads too: their unstable samples amplify any round-off difference.
-    wide = sample(jax.random.key(11), 15)
-    w1 = mc.monte_carlo(gains, wide, problem, devices=1, batch_size=4, progress=False)
-    w4 = mc.monte_carlo(gains, wide, problem, devices=4, batch_size=4, progress=False)
+    one = mc.monte_carlo(ctrl, samples, problem, devices=1, batch_size=4, progress=False)
+    four = mc.monte_carlo(ctrl, samples, problem, devices=4, batch_size=4, progress=False)
+    # The default spreads too, with noise and a disturbance: their unstable samples amplify
+    # any round-off difference.
+    noisy = Uncertainty(disturbance_torque_Nm=0.02, noise_std=[1e-6, 1e-12, 1e-12, 1e-5, 1e-10, 1e-10])
+    wide = sample(jax.random.key(11), 15, noisy)
+    w1 = mc.monte_carlo(ctrl, wide, problem, uncertainty=noisy, devices=1, batch_size=4, progress=False)
+    w4 = mc.monte_carlo(ctrl, wide, problem, uncertainty=noisy, devices=4, batch_size=4, progress=False)
 
     def compare(x, y):
         rel, identical = {}, True
@@ -53,12 +57,13 @@ SCRIPT = textwrap.dedent(
     wide_rel, wide_identical = compare(w1, w4)
 
     # The batch itself: every output sharded over the 4 devices, a quarter each.
-    setup = mc._setup(gains, problem, engine="stream", save_every=1, explode_m=10.0, noise_std=None,
-                      pzt_cross_stiffness=True, unroll=1)
-    items = mc._items(samples.take(slice(0, 8)), jf.LinkParams.paper(), with_nominal=False)
-    out = mc.run_batch(setup, items, tuple(jax.devices()))
+    cfg = batch.BatchConfig(engine="stream", t_final=0.5, dt=1e-3, tol=0.01, explode_m=10.0, save_every=1,
+                            noisy=False, disturbed=False, saturate=False, unroll=1, n_elements=40, n_modes=2,
+                            cross=True)
+    shared = batch.Shared(ctrl, problem.reference, None, None)
+    out = batch.run_batch(cfg, shared, batch.items_of(samples.take(slice(0, 8))), tuple(jax.devices()))
     shardings = []
-    for a in out:
+    for a in jax.tree_util.tree_leaves(out):
         sh = a.sharding
         shardings.append({
             "named": isinstance(sh, NamedSharding),
@@ -91,7 +96,7 @@ def test_four_devices_give_the_single_device_numbers():
     res = json.loads(line[len("RESULT ") :])
     print(res)
     assert res["n_devices"] == [1, 4]
-    assert res["diverged"] == 0
+    assert res["diverged"] == 0 and res["wide_diverged"] > 0
     # Every device runs the same per-device program on the same per-device batch shape, so
     # the numbers are bit-identical, for the narrow and the default spreads alike.
     assert res["identical"] == [True, True], res

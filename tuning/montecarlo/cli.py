@@ -1,4 +1,4 @@
-"""``jaxflex montecarlo``: robustness of a gain set over sampled plants.
+"""``jaxflex montecarlo``: robustness of a controller over sampled plants.
 
 Writes ``summary.json`` (pass rate, failures, statistics, sensitivities, settings),
 ``samples.npz`` and ``samples.csv`` (one row per sample: metrics and sampled deviations),
@@ -31,7 +31,7 @@ def _positive_int(text: str) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "montecarlo",
-        help="Monte Carlo robustness of SMC gains over sampled plants (pass rate, statistics, plots)",
+        help="Monte Carlo robustness of the decoupled SMC over sampled plants (pass rate, statistics, plots)",
         description=__doc__.split("\n\n")[0],
     )
     p.add_argument("--samples", type=_positive_int, default=4096, help="number of sampled plants (default 4096)")
@@ -100,7 +100,7 @@ def uncertainty_from_args(args: argparse.Namespace, **kwargs: Any):
     Options not given are ``None`` (so that ``jaxflex tune`` can tell them apart) and take
     their defaults here: the default preset, scale 1, no overrides, uniform spreads.
     """
-    from .sampling import Uncertainty, parse_spread
+    from ..sampling import Uncertainty, parse_spread
 
     scale = 1.0 if args.scale is None else args.scale
     if not math.isfinite(scale) or scale < 0:
@@ -165,9 +165,10 @@ def run(args: argparse.Namespace) -> int:
 
     import jaxflex as jf
 
-    from .montecarlo import Spec, monte_carlo, screen, screen_sources
-    from .problem import default_problem
-    from .sampling import sample
+    from ..problem import default_problem
+    from ..sampling import sample
+    from .screen import screen, screen_sources
+    from .study import monte_carlo
 
     for name in ("t_final", "dt", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm"):
         value = getattr(args, name)
@@ -180,6 +181,9 @@ def run(args: argparse.Namespace) -> int:
         overrides["dt"] = args.dt
     problem = default_problem(**overrides)
     gains, source = load_gains(args.gains, problem.n_channels)
+    # The paper's controller on the nominal model, with the gains under test.
+    problem = problem.replace(controller=jf.DecoupledSMC.build(problem.model, gains, problem.switching))
+    problem.validate()
     uncertainty = uncertainty_from_args(
         args,
         tip_deflection_m=args.tip_deflection_mm * 1e-3,
@@ -191,10 +195,10 @@ def run(args: argparse.Namespace) -> int:
     uncertainty.validate(problem.model.n_states)
     if args.screen is not None:
         screen_sources(uncertainty, what="--screen")  # refuse before the study runs
-    spec = Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3)
+    spec = jf.Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3)
     samples = sample(jax.random.key(args.seed), args.samples, uncertainty)
     result = monte_carlo(
-        gains,
+        problem.controller,
         samples,
         problem,
         uncertainty=uncertainty,
@@ -212,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
     plot_scatter(result, out / "scatter.png")
     _print_report(summary)
     if args.screen is not None:
-        table = screen(gains, jax.random.key(args.seed), args.screen, problem, uncertainty, spec=spec,
+        table = screen(problem.controller, jax.random.key(args.seed), args.screen, problem, uncertainty, spec=spec,
                        batch_size=args.batch_size, engine=args.engine, progress=not args.no_progress)  # fmt: skip
         table.update(seed=args.seed, gains=summary["gains"], spec=summary["spec"], saturate=bool(problem.saturate))
         jf.io.atomic_write_json(out / "screen.json", table)
@@ -226,9 +230,9 @@ def _print_screen(table: dict) -> None:
     print(f"  {'source':<16}{'spread':>8}{'pass':>8}{'diverged':>10}{'over V':>8}{'gain error p50':>16}")
     for r in [*table["rows"], table["all"]]:
         spread = "" if r["spread"] is None else f"{r['spread']:g}"
+        gain = "-" if r["input_gain_error_p50"] is None else f"{r['input_gain_error_p50']:.3g}"
         print(
-            f"  {r['source']:<16}{spread:>8}{r['pass_rate']:>8.1%}{r['diverged']:>10d}{r['over_voltage']:>8d}"
-            f"{r['input_gain_error_p50']:>16.3g}"
+            f"  {r['source']:<16}{spread:>8}{r['pass_rate']:>8.1%}{r['diverged']:>10d}{r['over_voltage']:>8d}{gain:>16}"
         )
 
 
@@ -249,8 +253,11 @@ def plot_screen(table: dict, path: pathlib.Path) -> None:
     a.set_xlim(0, 1)
     a.set_xlabel("pass rate")
     a.set_yticks(y, names, fontsize=8)
-    err = np.array([max(r["input_gain_error_p50"], 1e-16) for r in rows])
-    worst = np.array([max(r["input_gain_error_worst"], 1e-16) for r in rows])
+
+    def gain_error(key: str) -> np.ndarray:  # None (a controller without one): not drawn
+        return np.array([np.nan if r[key] is None else max(r[key], 1e-16) for r in rows])
+
+    err, worst = gain_error("input_gain_error_p50"), gain_error("input_gain_error_worst")
     b.barh(y, worst, color="tab:orange", alpha=0.4, label="worst")
     b.barh(y, err, color="tab:orange", label="p50")
     b.set_xscale("log")
@@ -264,14 +271,14 @@ def plot_screen(table: dict, path: pathlib.Path) -> None:
 
 
 def _table(result) -> dict[str, np.ndarray]:
-    from .montecarlo import _columns, deviation_columns
+    from .stats import columns, deviation_columns
 
     ps = result.per_sample
     n_modes = ps["max_modal_tip_m"].shape[1]
     cols = {"index": ps["index"], "passed": ps["passed"].astype(int), "diverged": ps["diverged"].astype(int)}
     dt = result.summary["dt"]
     cols["diverged_at_s"] = np.where(ps["diverged"], ps["diverged_step"] * dt, np.inf)
-    cols.update(_columns(ps, n_modes))
+    cols.update(columns(ps, n_modes))
     cols.update({f"dev_{k}": v for k, v in deviation_columns(result.deviation).items()})
     return cols
 
@@ -302,11 +309,11 @@ def plot_histograms(result, path: pathlib.Path) -> None:
 
     import jaxflex as jf
 
-    from .montecarlo import _columns
+    from .stats import columns
 
     ps, sm = result.per_sample, result.summary
     n_modes = ps["max_modal_tip_m"].shape[1]
-    cols = _columns(ps, n_modes)
+    cols = columns(ps, n_modes)
     names = [k for k in cols if not k.startswith("abs_final_error_mode")]
     limits = sm["u_limit_V"]
     ok = ~ps["diverged"]
@@ -357,11 +364,11 @@ def plot_scatter(result, path: pathlib.Path, top: int = 3) -> None:
 
     import jaxflex as jf
 
-    from .montecarlo import _columns, deviation_columns
+    from .stats import columns, deviation_columns
 
     ps, sm = result.per_sample, result.summary
     n_modes = ps["max_modal_tip_m"].shape[1]
-    cols = _columns(ps, n_modes)
+    cols = columns(ps, n_modes)
     devs = deviation_columns(result.deviation)
     pzt = [k for k in cols if k.startswith("peak_voltage_pzt")]
     metrics = [*pzt[:2], "settle_time_s", "max_modal_tip_mode1_m"]
@@ -404,7 +411,7 @@ def plot_scatter(result, path: pathlib.Path, top: int = 3) -> None:
 
 
 def _div_corr(x: np.ndarray, diverged: np.ndarray) -> float:
-    from .montecarlo import spearman
+    from .stats import spearman
 
     return spearman(x, diverged.astype(float)) if 0 < diverged.sum() < diverged.size else 0.0
 
