@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_custom_controller import HubPD  # the PD law written in a test file
 
 import jaxflex as jf
 import tuning
@@ -27,31 +28,6 @@ BATCH = 8
 # paper's 1 ms layer chatters there and never settles within 1 %.
 GAINS = jf.SMCGains.create([10.0] * 3, [10.0, 0.1, 0.01], [0.1, 1e-3, 1e-4])
 LOOSE = jf.Spec(u_limit_V=[1e9] * 3)
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class JointPD(jf.Controller):
-    """A controller written here: PD on the joint output y_1 = L theta, PZTs at 0 V.
-
-    u_m = kp (r_1 - y_1) - kd y_1' [V], with y_1 and y_1' read through the nominal C and C A.
-    """
-
-    kp: jax.Array  # V per m of tip arc
-    kd: jax.Array  # V s per m of tip arc
-    c1: jax.Array
-    c1a: jax.Array
-    n_inputs: int = dataclasses.field(default=3, metadata=dict(static=True))
-
-    @classmethod
-    def build(cls, model: jf.Model, kp: float = 9.0, kd: float = 4.0) -> JointPD:
-        dtype = model.A.dtype
-        return cls(jnp.asarray(kp, dtype), jnp.asarray(kd, dtype), model.C[0], (model.C @ model.A)[0], model.n_inputs)
-
-    def __call__(self, t, x, reference):
-        r, _, _ = reference(t)
-        u_m = self.kp * (r[0] - self.c1 @ x) - self.kd * (self.c1a @ x)
-        return jnp.zeros(self.n_inputs, x.dtype).at[0].set(u_m), ()
 
 
 @pytest.fixture(scope="module")
@@ -219,40 +195,6 @@ def test_noise_and_disturbance_change_the_response_reproducibly(problem, ctrl):
     np.testing.assert_array_equal(zero.per_sample["peak_voltage_V"], quiet.per_sample["peak_voltage_V"])
 
 
-def test_any_controller_runs_a_study(problem):
-    # A PD law written in this file: no input-gain error (NaN), PZTs exactly at 0 V.
-    pd = JointPD.build(problem.model, kp=30.0, kd=12.0)
-    s = sample(jax.random.key(6), N, MILD)
-    spec = jf.Spec(u_limit_V=[40.0, 1.0, 1.0], max_modal_tip_m=1e-2)
-    res = monte_carlo(pd, s, problem, progress=False, batch_size=BATCH, spec=spec)
-    ps = res.per_sample
-    assert not ps["diverged"].any()
-    assert np.all(ps["peak_voltage_V"][:, 1:] == 0.0)
-    assert np.all(np.isnan(ps["input_gain_error"])) and np.isnan(res.nominal["input_gain_error"])
-    st = res.summary["stats"]["input_gain_error"]
-    assert st["n"] == 0 and st["p50"] is None
-    assert res.summary["gains"] is None and res.summary["controller"] == "JointPD"
-    # At rest the whole slew is the error: the motor's peak is at least kp * slew.
-    assert np.all(ps["peak_voltage_V"][:, 0] >= 30.0 * problem.slew * (1 - 1e-12))
-    # Its metrics are jf.simulate's on the sampled plant.
-    plant = jf.build_model(jax.tree_util.tree_map(lambda a: a[2], s.params))
-    traj = jf.simulate(plant, pd, problem.reference, t_final=problem.t_final, dt=problem.dt)
-    m = jf.trajectory_metrics(traj)
-    np.testing.assert_allclose(ps["peak_voltage_V"][2], np.asarray(m.peak_voltage_V), rtol=1e-12)
-    np.testing.assert_allclose(ps["max_modal_tip_m"][2], np.asarray(m.max_modal_tip_m), rtol=1e-9)
-    assert ps["settle_time_s"][2] == pytest.approx(float(m.settle_time_s), abs=1e-12)
-    # Within 40 V on the motor (the PZTs' 1 V limits are met at 0 V), settled, modes below 1 cm: every sample
-    # passes; the default 5 mm modal limit or a 20 V motor limit fails every one.
-    assert np.all(ps["settle_time_s"] < problem.t_final) and res.pass_rate == 1.0
-    assert np.all(ps["max_modal_tip_m"][:, 0] > 5e-3) and np.all(ps["peak_voltage_V"][:, 0] > 20.0)
-    for tight in (dataclasses.replace(spec, max_modal_tip_m=5e-3), dataclasses.replace(spec, u_limit_V=[20.0, 1, 1])):
-        assert monte_carlo(pd, s, problem, progress=False, batch_size=BATCH, spec=tight).pass_rate == 0.0
-    # The same law screens too (the rows report no input-gain error).
-    table = tuning.screen(pd, jax.random.key(6), N, problem, MILD, progress=False, batch_size=BATCH)
-    assert table["all"]["input_gain_error_p50"] is None
-    assert table["all"]["pass_rate"] == monte_carlo(pd, s, problem, progress=False, batch_size=BATCH).pass_rate
-
-
 def test_clear_errors(problem, ctrl):
     s = sample(jax.random.key(0), N, MILD)
     fast = jf.DecoupledSMC.build(problem.model, jf.SMCGains.create([10.0] * 3, [10.0, 0.1, 0.01], [1e-4, 1e-6, 1e-7]))
@@ -261,7 +203,7 @@ def test_clear_errors(problem, ctrl):
     with pytest.raises(ValueError, match=r"controller must be a jf\.Controller, got jf\.SMCGains"):
         monte_carlo(GAINS, s, problem, progress=False)
     with pytest.raises(ValueError, match=r"must return u of shape \(3,\)"):
-        monte_carlo(dataclasses.replace(JointPD.build(problem.model), n_inputs=2), s, problem, progress=False)
+        monte_carlo(dataclasses.replace(HubPD.build(problem.model), n_inputs=2), s, problem, progress=False)
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got 0"):
         monte_carlo(ctrl, s, problem, batch_size=0, progress=False)
     with pytest.raises(ValueError, match=r"engine must be one of \('stream', 'simulate'\), got 'euler'"):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 
 import jax
@@ -26,23 +25,6 @@ def problem():
 @pytest.fixture(scope="module")
 def base(problem):
     return problem.controller  # the paper's gains, eps = k / 1000
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class JointPD(jf.Controller):
-    """u_m = kp e + kd e' on the joint output (written outside the library); PZTs at 0 V."""
-
-    kp: jax.Array
-    kd: jax.Array
-    c1: jax.Array
-    c1a: jax.Array
-    n_inputs: int = dataclasses.field(default=3, metadata=dict(static=True))
-
-    def __call__(self, t, x, reference):
-        r, r_dot, _ = reference(t)
-        e, e_dot = r[0] - self.c1 @ x, r_dot[0] - self.c1a @ x
-        return jnp.zeros(self.n_inputs, x.dtype).at[0].set(self.kp * e + self.kd * e_dot), ()
 
 
 def test_grid_sweep_equals_one_by_one_evaluation(problem, base, monkeypatch):
@@ -101,22 +83,6 @@ def test_batch_sweep_and_errors(problem, base):
         sweep(problem, batch, ("lam_theta", [1.0]), ("k_theta", [0.1]))
     with pytest.raises(ValueError, match="needs leaves with a leading batch axis"):
         sweep(problem, base)
-
-
-def test_sweep_any_controller(problem):
-    pd = JointPD(jnp.asarray(9.0), jnp.asarray(4.0), problem.model.C[0], (problem.model.C @ problem.model.A)[0])
-    pd_problem = problem.replace(controller=pd)
-    # Scalar leaves are named by their field; the model rows (6 entries) are not sweepable.
-    assert list(leaf_names(pd)) == ["kp", "kd"]
-    res = sweep(pd_problem, pd, ("kp", [5.0, 9.0]), ("kd", [2.0, 4.0]))
-    assert res.cost.shape == (2, 2) and res.gains is None
-    one = tuning.evaluate(pd_problem, dataclasses.replace(pd, kp=jnp.asarray(5.0), kd=jnp.asarray(4.0)))
-    np.testing.assert_allclose(res.cost[1, 0], float(one.cost), rtol=1e-10)
-    assert res.point(2)["leaves"] == {"kp": 5.0, "kd": 4.0}
-    # The motor's command starts at kp times the slew, and the peak grows with kp.
-    peak = res.peak_voltage_V[:, :, 0]
-    assert np.all(peak >= np.array([5.0, 9.0]) * problem.slew * (1 - 1e-12)) and np.all(peak[:, 1] > peak[:, 0])
-    assert np.all(res.peak_voltage_V[..., 1:] == 0.0)
 
 
 def test_cmaes_baseline_improves_and_counts_simulations(problem, base):

@@ -34,34 +34,6 @@ def _with_gains(problem, gains):
     return problem.replace(controller=problem.controller.replace(gains=gains))
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class JointPD(jf.Controller):
-    """A PD law on the joint output, written outside the library: u_m = kp e + kd e', PZTs at 0 V."""
-
-    kp: jax.Array  # V per m of tip arc
-    kd: jax.Array  # V s per m of tip arc
-    c1: jax.Array  # the joint row of C
-    c1a: jax.Array  # the joint row of C A
-    n_inputs: int = dataclasses.field(default=3, metadata=dict(static=True))
-
-    @classmethod
-    def build(cls, model, kp=9.0, kd=4.0):
-        dtype = model.A.dtype
-        c1a = (model.C @ model.A)[0]
-        return cls(jnp.asarray(kp, dtype), jnp.asarray(kd, dtype), model.C[0], c1a, model.n_inputs)
-
-    def __call__(self, t, x, reference):
-        r, r_dot, _ = reference(t)
-        e, e_dot = r[0] - self.c1 @ x, r_dot[0] - self.c1a @ x
-        return jnp.zeros(self.n_inputs, x.dtype).at[0].set(self.kp * e + self.kd * e_dot), ()
-
-
-@pytest.fixture(scope="module")
-def pd_problem(problem):
-    return problem.replace(controller=JointPD.build(problem.model))
-
-
 def test_penalty_zero_inside_limits_and_growing_outside():
     limits = jnp.array([10.0, 200.0, 200.0])
     t = jnp.linspace(0.0, 1.0, 101)[:, None]
@@ -266,34 +238,6 @@ def test_mask_fixes_gains(problem):
     assert g["lam"] == pytest.approx([10.0, 10.0, 10.0])
     assert g["k"][1:] == pytest.approx([0.1, 0.01])
     assert g["k"][0] != pytest.approx(10.0)
-
-
-def test_tune_any_controller(pd_problem):
-    # A control law the library does not know: its leaves kp and kd, positive, in log space.
-    res = tuning.tune(pd_problem, ["controller.kp", "controller.kd"], iterations=3, progress=False)
-    assert res.space.names() == ["log_kp", "log_kd"]
-    assert res.compilations == 1 and res.n_rejected == 0 and len(res.history) == 3
-    costs = [h["cost"] for h in res.history]
-    assert costs[-1] < costs[0]
-    assert res.gains is None and "gains" not in res.history[0]
-    assert res.history[0]["leaves"] == pytest.approx({"controller.kp": 9.0, "controller.kd": 4.0}, rel=1e-14)
-    assert isinstance(res.controller, JointPD)
-    best = min(res.history, key=lambda h: h["cost"])
-    assert float(res.controller.kp) == pytest.approx(best["leaves"]["controller.kp"], rel=1e-12)
-    assert res.summary["tuned"]["parameters"]["kp"] == pytest.approx(float(res.controller.kp))
-    assert res.summary["tuned"]["cost"] == pytest.approx(best["cost"], rel=1e-9)
-    # Without a space a controller that has no SMC gains is refused, naming what to pass.
-    with pytest.raises(ValueError, match=r"JointPD\) has no SMC gains: pass space="):
-        tuning.tune(pd_problem, iterations=1, progress=False)
-    with pytest.raises(ValueError, match="free_k build the SMC gain space: give them or space="):
-        tuning.tune(pd_problem, ["controller.kp"], free_k=False, iterations=1, progress=False)
-
-
-def test_tuner_refuses_a_start_beyond_the_rk4_limit(pd_problem):
-    # kd = 50 V s/m on the light hub is a rate of ~6500 1/s: the core's check names the dt to use.
-    stiff = pd_problem.replace(controller=dataclasses.replace(pd_problem.controller, kd=jnp.asarray(50.0)))
-    with pytest.raises(ValueError, match=r"beyond RK4's stability limit: .* Use dt <= 0\.000426"):
-        tuning.tune(stiff, ["controller.kd"], iterations=1, progress=False)
 
 
 def test_non_finite_step_is_rejected_and_retried(problem):
