@@ -361,16 +361,20 @@ def test_screen_varies_one_source_at_a_time(problem, ctrl):
         tuning.screen(ctrl, jax.random.key(2), N, problem, Uncertainty.none(), progress=False)
 
 
-def test_build_plants_compiles_once_per_batch_shape():
+def test_build_plants_compiles_once_per_batch_shape(monkeypatch):
     from tuning.montecarlo.robust import plant_builder
 
+    # Count traces of build_model (a jitted function retraces exactly when it recompiles).
+    traces = []
+    real = jf.build_model
+    monkeypatch.setattr(jf, "build_model", lambda *a, **k: traces.append(1) or real(*a, **k))
+    plant_builder.cache_clear()
     a = sample(jax.random.key(0), 3, MILD).params
     b = sample(jax.random.key(1), 3, MILD).params
     pa = build_plants(a)
-    fn = plant_builder(40, 2, True)
-    before = fn._cache_size()
     pb = build_plants(b)  # new parameters, same batch shape: no new compilation
-    assert fn._cache_size() == before >= 1
+    assert len(traces) == 1
+    plant_builder.cache_clear()
     assert not np.array_equal(np.asarray(pa.A), np.asarray(pb.A))
     # A batched eigenproblem rounds differently from a single one (measured ~5e-11 relative
     # on the 10^6-sized stiffness entries).
