@@ -1,29 +1,42 @@
 """Benchmarks: jaxflex against what a user would pick instead, and against the compiled-loop limit.
 
-``jaxflex bench [--quick] [--out DIR]`` times, with a warm-up, repeated runs and medians, the
-paper's closed loop (decoupling + ``tanh`` SMC, RK4 with the controller at every stage):
+``jaxflex bench [--quick] [--out DIR] [--compare OLD/bench.json]`` times, with a warm-up, repeated
+runs and medians, the paper's closed loop (``jf.DecoupledSMC`` with ``tanh`` switching, RK4 with the
+controller at every stage):
 
-1. one simulation (2 s at dt = 1e-4, 20 000 steps): ``jaxflex.simulate`` under ``jit``
-   (compile time apart) against scipy ``solve_ivp`` on the same right-hand side, a plain
-   numpy RK4 loop, python-control (``nlsys`` plant and controller, ``interconnect``,
-   ``input_output_response``) and an allocation-free numba RK4 loop of the same arithmetic;
-2. batches of simulations with different gains: ``vmap`` (on one device, and sharded over
-   the CPU cores when JAX sees several) against the numba loop under ``prange``;
-3. ``value_and_grad`` of the default tuning cost (``tuning.cost``) against one forward
-   simulation of the same horizon and against central finite differences of all gains;
+1. one simulation (2 s at dt = 1e-4, 20 000 steps): ``jaxflex.simulate`` under ``jit`` (compile
+   time apart) against scipy ``solve_ivp`` on the same right-hand side, a plain numpy RK4 loop,
+   python-control (``nlsys`` plant and controller, ``interconnect``, ``input_output_response``) and
+   an allocation-free numba RK4 loop of the same arithmetic;
+2. batches of simulations with different gains: ``vmap`` of ``jaxflex.simulate`` over a batch of
+   controllers (on one device, and sharded over the CPU cores when JAX sees several) against the
+   numba loop under ``prange``;
+3. ``value_and_grad`` of the default tuning cost (``tuning.cost.evaluate`` through the tuner's
+   space, ``tuning.gain_space``) against one forward simulation of the same horizon and against
+   central finite differences of all its parameters;
 4. a Monte Carlo study (``tuning.monte_carlo``) including the per-sample model builds;
-5. the default tuner (``tuning.tune`` on ``tuning.default_problem()``) end to end.
+5. the default tuner (``jaxflex tune --out DIR --quiet``) end to end, in a fresh process.
 
-Every row checks that its implementations agree on the final state (or gradient) and
-writes the raw numbers, the check and the machine to ``DIR/bench.json``. The baselines
-(scipy, numba, python-control) come from the optional ``bench`` extra and are imported
-only inside the functions that use them; ``--no-baselines`` runs the jaxflex rows alone.
+Every JAX row runs on jaxflex's one RK4 loop (``jaxflex.simulate``); the numpy, numba, scipy and
+python-control entries are those libraries' own loops. Every row checks that its implementations
+agree on the final state (or gradient) and writes the raw numbers, the checks and the machine to
+``DIR/bench.json``; a failed check makes ``jaxflex bench`` exit with 1. The baselines (scipy,
+numba, python-control) come from the optional ``bench`` extra and are imported only inside the
+functions that use them; ``--no-baselines`` runs the jaxflex rows alone.
 
 Agreement on a final state x against the jaxflex reference x_ref is measured per state
 component relative to that component's scale, the peak |x_ref,i(t)| over the run:
 max_i |x_i - x_ref,i| / max_t |x_ref,i(t)|. The states end near rest, so their final
 values alone are no scale (a velocity that has decayed to 1e-9 of its peak would turn
 round-off into a large "relative" error).
+
+Before/after comparisons: ``--compare OLD/bench.json`` adds, per entry matched by row and name,
+the old median and the ratio new/old to the table and to ``bench.json`` (``comparison``). Run the
+old code right before the new one on the same machine, e.g. with a worktree of the previous
+commit in OLD_SRC::
+
+    cd OLD_SRC && PYTHONPATH=OLD_SRC python -m jaxflex.cli bench --quick --out /tmp/old
+    cd NEW_SRC && python -m jaxflex.cli bench --quick --out /tmp/new --compare /tmp/old/bench.json
 """
 
 from __future__ import annotations
@@ -204,10 +217,13 @@ def state_disagreement(x: Any, x_ref: Any, scale: Any) -> float:
 
 @dataclasses.dataclass(frozen=True)
 class Loop:
-    """The paper's closed loop as numpy arrays (nominal plant = model).
+    """The paper's closed loop: the jaxflex controller and reference, and their matrices as numpy arrays.
 
     u = F x + G v,  v = -lam e' - k tanh(s / eps),  s = lam e + e',  e = C x - y_ref,
-    e' = CA x,  x' = A x + B clip(u, -u_limit, u_limit).
+    e' = CA x,  x' = A x + B clip(u, -u_limit, u_limit)  (nominal plant = model).
+
+    The numpy arrays (for the baselines) are the controller's own: C, CA and F are the rows of
+    its ``feedback`` = [C; CA; F], G its input gain.
     """
 
     A: np.ndarray
@@ -225,7 +241,8 @@ class Loop:
     dt: float
     n_steps: int
     model: Any = dataclasses.field(repr=False, compare=False)
-    decoupling: Any = dataclasses.field(repr=False, compare=False)
+    controller: Any = dataclasses.field(repr=False, compare=False)
+    reference: Any = dataclasses.field(repr=False, compare=False)
 
     @property
     def t_final(self) -> float:
@@ -244,33 +261,35 @@ def paper_loop(t_final: float, dt: float) -> Loop:
     still evaluated, as in ``jaxflex.simulate``).
     """
     model = jf.build_model(jf.LinkParams.paper())
-    dec = jf.decouple(model)
-    gains = jf.SMCGains.paper()
+    controller = jf.DecoupledSMC.build(model, jf.SMCGains.paper(), "tanh")
     length = float(model.length)
     n_steps = round(t_final / dt)
     if n_steps < 1 or abs(t_final / dt - n_steps) > 1e-6 * max(1.0, n_steps):
         raise ValueError(f"bench: t_final = {t_final:g} s must be a positive multiple of dt = {dt:g} s")
+    y_ref = np.array([length * math.pi / 4, 1e-4, 1e-5])
 
     def a(v):
         return np.ascontiguousarray(np.asarray(v, dtype=np.float64))
 
+    gains = controller.gains
     return Loop(
         A=a(model.A),
         B=a(model.B),
-        C=a(model.C),
-        CA=a(model.C @ model.A),
-        F=a(dec.F),
-        G=a(dec.G),
+        C=a(controller.C),
+        CA=a(controller.CA),
+        F=a(controller.F),
+        G=a(controller.G),
         lam=a(gains.lam),
         k=a(gains.k),
         eps=a(gains.eps),
-        y_ref=np.array([length * math.pi / 4, 1e-4, 1e-5]),
+        y_ref=y_ref,
         u_limit=np.full(model.n_inputs, np.inf),
         x0=np.zeros(model.n_states),
         dt=float(dt),
         n_steps=n_steps,
         model=model,
-        decoupling=dec,
+        controller=controller,
+        reference=jf.Setpoint(jnp.asarray(y_ref)),
     )
 
 
@@ -436,65 +455,43 @@ def control_final(system, loop: Loop, rtol: float = SOLVE_IVP_RTOL) -> np.ndarra
 # The jaxflex side
 
 
-def jaxflex_final_state(loop: Loop, *, save_every: int | None = None) -> Callable:
-    """jit(gains -> final state) of ``jaxflex.simulate`` on the loop (``save_every`` default: final only).
+def jaxflex_final_state(loop: Loop, *, every: int | None = None) -> Callable:
+    """(controller, reference) -> final state of ``jaxflex.simulate`` on the loop's plant.
 
-    The gains are traced arguments, so the jitted function skips ``simulate``'s eager
-    checks (they need concrete values) and is compiled once for every gain set.
+    ``every``: the recorder's ``jf.Store(every)`` (default ``loop.n_steps``: the initial and the
+    final state only; 1: every step stored). Under ``jit`` the controller and the reference are
+    traced arguments, so ``simulate``'s eager checks (they need concrete values) are skipped
+    and one compilation serves every gain set.
     """
-    every = loop.n_steps if save_every is None else save_every
+    record = jf.Store(loop.n_steps if every is None else every)
 
-    def run(lam, k, eps):
+    def run(controller: Any, reference: Any) -> jax.Array:
         traj = jf.simulate(
-            loop.model,
-            loop.decoupling,
-            jf.SMCGains(lam, k, eps),
-            loop.y_ref,
-            t_final=loop.t_final,
-            dt=loop.dt,
-            u_limit=loop.u_limit,
-            save_every=every,
+            loop.model, controller, reference, t_final=loop.t_final, dt=loop.dt, u_limit=loop.u_limit, record=record
         )
         return traj.x[-1]
 
     return run
 
 
-def state_major_batch(loop: Loop) -> Callable:
-    """jit((lam, k, eps) of shape (B, n_out) -> final states (B, n_x)) with a (n_x, B) state.
+def batch_controllers(loop: Loop, lam: Any, k: Any, eps: Any) -> Any:
+    """The loop's controller with a batch of gains (leading axis) and its one [C; CA; F] and G."""
+    return loop.controller.replace(gains=jf.SMCGains(*(jnp.asarray(g) for g in (lam, k, eps))))
 
-    The same closed loop and RK4 arithmetic as ``jaxflex.simulate``, written for a batch:
-    the state is one (n_x, B) array and every mat-vec is a matrix product over the whole
-    batch. Not part of the jaxflex API: row 2 reports it as a probe of what the batched
-    state update could cost in this layout (see the README's Benchmarks section).
+
+def batch_axes(loop: Loop) -> Any:
+    """``vmap`` axes of ``batch_controllers``: the gains are batched, the feedback matrices shared.
+
+    With shared matrices every mat-vec of a stage is one (n, k) x (k, B) matrix product over the
+    batch; a controller batch with per-sample matrices (``vmap`` of ``DecoupledSMC.build``) is a
+    batched (B, n, k) product instead, slower on the CPU.
     """
-    A, B, C, CA, F, G = (jnp.asarray(getattr(loop, name)) for name in ("A", "B", "C", "CA", "F", "G"))
-    y_ref = jnp.asarray(loop.y_ref)[:, None]
-    lim = jnp.asarray(loop.u_limit)[:, None]
-    x0 = jnp.asarray(loop.x0)[:, None]
-    dt, n_steps = loop.dt, loop.n_steps
+    return loop.controller.replace(gains=jf.SMCGains(0, 0, 0), feedback=None, G=None)
 
-    def run(lam, k, eps):
-        lam, k, eps = lam.T, k.T, eps.T
 
-        def rhs(X):
-            e = C @ X - y_ref
-            e_dot = CA @ X
-            v = -lam * e_dot - k * jnp.tanh((lam * e + e_dot) / eps)
-            return A @ X + B @ jnp.clip(F @ X + G @ v, -lim, lim)
-
-        def step(X, _):
-            k1 = rhs(X)
-            k2 = rhs(X + 0.5 * dt * k1)
-            k3 = rhs(X + 0.5 * dt * k2)
-            k4 = rhs(X + dt * k3)
-            return X + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), None
-
-        X0 = jnp.broadcast_to(x0, (x0.shape[0], lam.shape[1]))
-        X, _ = jax.lax.scan(step, X0, None, length=n_steps)
-        return X.T
-
-    return jax.jit(run)
+def jaxflex_batch(loop: Loop) -> Callable:
+    """jit(vmap(controllers -> final states)) of ``jaxflex.simulate`` over ``batch_controllers``."""
+    return jax.jit(jax.vmap(jaxflex_final_state(loop), in_axes=(batch_axes(loop), None)))
 
 
 def batch_gains(loop: Loop, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -511,11 +508,16 @@ def batch_gains(loop: Loop, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarr
 
 
 def check_batch_stable(loop: Loop, lam: np.ndarray, k: np.ndarray, eps: np.ndarray) -> None:
-    """Raise ValueError unless every gain set of the batch is inside RK4's limit at the loop's dt."""
-    worst = min(
-        jf.max_stable_dt(loop.model, loop.decoupling, jf.SMCGains.create(lam[i], k[i], eps[i]))
-        for i in np.unique(np.r_[np.argmax(lam, axis=0), np.argmax(k / eps, axis=0)])
+    """Raise ValueError unless every gain set of the batch is inside RK4's limit at the loop's dt
+    (``jf.max_stable_dt`` of the whole batch: the fastest controller sets the bound)."""
+    n = lam.shape[0]
+    ctrl = batch_controllers(loop, lam, k, eps)
+    # batch=True wants a leading batch axis on every leaf of the controller.
+    ctrl = ctrl.replace(
+        feedback=jnp.broadcast_to(ctrl.feedback, (n, *ctrl.feedback.shape)),
+        G=jnp.broadcast_to(ctrl.G, (n, *ctrl.G.shape)),
     )
+    worst = jf.max_stable_dt(loop.model, ctrl, batch=True)
     if loop.dt > worst:
         raise ValueError(f"bench: the batch gains need dt <= {worst:.3g} s, the loop uses {loop.dt:g} s")
 
@@ -524,27 +526,23 @@ def check_batch_stable(loop: Loop, lam: np.ndarray, k: np.ndarray, eps: np.ndarr
 # Rows
 
 
-def _entry(name: str, timing: dict[str, Any], **extra: Any) -> dict[str, Any]:
-    return {"name": name, **timing, **extra}
+def _entry(name: str, timing: dict[str, Any], kind: str = "jaxflex", **extra: Any) -> dict[str, Any]:
+    """One timed entry; ``kind`` is ``"jaxflex"`` (jaxflex / tuning code) or ``"baseline"`` (another library)."""
+    return {"name": name, "kind": kind, **timing, **extra}
 
 
 def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
     """Row 1: one simulation; every implementation against the jaxflex reference final state."""
-    gains = loop.gains()
-    g = (gains.lam, gains.k, gains.eps)
+    ctrl, ref = loop.controller, loop.reference
     n = loop.n_steps
     out: dict[str, Any] = {"n_steps": n, "dt": loop.dt, "t_final": loop.t_final, "entries": []}
 
-    full = jax.jit(jaxflex_final_state(loop, save_every=1))
+    full = jax.jit(jaxflex_final_state(loop, every=1))
     # The stored trajectory of the full run gives the reference final state and each state's scale.
     traj_fn = jax.jit(
-        lambda lam, k, eps: (
-            jf.simulate(
-                loop.model, loop.decoupling, jf.SMCGains(lam, k, eps), loop.y_ref, t_final=loop.t_final, dt=loop.dt
-            ).x
-        )
+        lambda c, r: jf.simulate(loop.model, c, r, t_final=loop.t_final, dt=loop.dt, u_limit=loop.u_limit).x
     )
-    xs = np.asarray(traj_fn(*g))
+    xs = np.asarray(traj_fn(ctrl, ref))
     x_ref = xs[-1]
     scale = np.max(np.abs(xs), axis=0)
     scale = np.where(scale > 0, scale, 1.0)
@@ -552,19 +550,19 @@ def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
     out["state_scale"] = scale.tolist()
 
     final = jax.jit(jaxflex_final_state(loop))
-    c_final, x = compile_time(lambda: final(*g))
-    t = time_call(lambda: final(*g), sizes.repeats)
+    c_final, x = compile_time(lambda: final(ctrl, ref))
+    t = time_call(lambda: final(ctrl, ref), sizes.repeats)
     out["entries"].append(
         _entry("jaxflex jit, final state", t, compile_s=c_final, disagreement=state_disagreement(x, x_ref, scale))
     )
-    c_full, x = compile_time(lambda: full(*g))
-    t = time_call(lambda: full(*g), sizes.repeats)
+    c_full, x = compile_time(lambda: full(ctrl, ref))
+    t = time_call(lambda: full(ctrl, ref), sizes.repeats)
     out["entries"].append(
         _entry("jaxflex jit, every step stored", t, compile_s=c_full, disagreement=state_disagreement(x, x_ref, scale))
     )
 
     def api_call():
-        return jf.simulate(loop.model, loop.decoupling, gains, loop.y_ref, t_final=loop.t_final, dt=loop.dt).x[-1]
+        return jf.simulate(loop.model, ctrl, ref, t_final=loop.t_final, dt=loop.dt).x[-1]
 
     t = time_call(api_call, sizes.repeats)
     out["entries"].append(
@@ -580,7 +578,7 @@ def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
         c_nb, x = compile_time(lambda: rk4(*args, loop.dt, n))
         t = time_call(lambda: rk4(*args, loop.dt, n), sizes.repeats)
         out["entries"].append(
-            _entry("numba RK4 loop", t, compile_s=c_nb, disagreement=state_disagreement(x, x_ref, scale))
+            _entry("numba RK4 loop", t, "baseline", compile_s=c_nb, disagreement=state_disagreement(x, x_ref, scale))
         )
         ivp = {}
 
@@ -594,6 +592,7 @@ def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
             _entry(
                 f"scipy solve_ivp RK45 (rtol {SOLVE_IVP_RTOL:g}, atol {SOLVE_IVP_ATOL:g})",
                 t,
+                "baseline",
                 disagreement=state_disagreement(run_ivp(), x_ref, scale),
                 rhs_evaluations=ivp["nfev"],
                 adaptive_steps=ivp["n_steps"],
@@ -601,7 +600,7 @@ def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
         )
         t = time_call(lambda: numpy_rk4(loop), sizes.slow_repeats)
         out["entries"].append(
-            _entry("numpy RK4 loop", t, disagreement=state_disagreement(numpy_rk4(loop), x_ref, scale))
+            _entry("numpy RK4 loop", t, "baseline", disagreement=state_disagreement(numpy_rk4(loop), x_ref, scale))
         )
         system = control_system(loop)
         t = time_call(lambda: control_final(system, loop), sizes.slow_repeats)
@@ -609,6 +608,7 @@ def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
             _entry(
                 f"python-control nlsys + input_output_response (RK45, rtol {SOLVE_IVP_RTOL:g})",
                 t,
+                "baseline",
                 disagreement=state_disagreement(control_final(system, loop), x_ref, scale),
             )
         )
@@ -630,28 +630,36 @@ def _sharded_args(arrays: Sequence[np.ndarray]) -> tuple[list[Any], int]:
     return [jax.device_put(jnp.asarray(a), spec) for a in arrays], len(devices)
 
 
+BATCH_NOTE = (
+    "the earlier 'probe: state-major batched RK4, one device (not jaxflex API)' entry was a second JAX RK4 loop "
+    "and is removed: every JAX entry runs jaxflex.simulate"
+)
+
+
 def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
-    """Row 2: batches with different gains; vmap (one device / sharded) against numba prange."""
-    out: dict[str, Any] = {"n_steps": loop.n_steps, "t_final": loop.t_final, "batches": []}
-    vmapped = jax.jit(jax.vmap(jaxflex_final_state(loop)))
-    probe = state_major_batch(loop)
+    """Row 2: batches with different gains; vmap of ``jf.simulate`` over controllers (one device /
+    sharded) against numba prange."""
+    out: dict[str, Any] = {"n_steps": loop.n_steps, "t_final": loop.t_final, "batches": [], "note": BATCH_NOTE}
+    vmapped = jaxflex_batch(loop)
+    ref = loop.reference
     rk4_batch = numba_kernels()[1] if baselines else None
     for n_batch in sizes.batch_sizes:
         lam, k, eps = batch_gains(loop, int(n_batch))
         check_batch_stable(loop, lam, k, eps)
-        gj = [jnp.asarray(a) for a in (lam, k, eps)]
+        ctrls = batch_controllers(loop, lam, k, eps)
         steps = int(n_batch) * loop.n_steps
         res: dict[str, Any] = {"batch": int(n_batch), "trajectory_steps": steps, "entries": []}
-        c, x_ref = compile_time(lambda gj=gj: vmapped(*gj))
+        c, x_ref = compile_time(lambda ctrls=ctrls: vmapped(ctrls, ref))
         x_ref = np.asarray(x_ref)
         scale = np.max(np.abs(x_ref), axis=0)
         scale = np.where(scale > 0, scale, 1.0)
-        t = time_call(lambda gj=gj: vmapped(*gj), sizes.slow_repeats, warmup=0)
+        t = time_call(lambda ctrls=ctrls: vmapped(ctrls, ref), sizes.slow_repeats, warmup=0)
         res["entries"].append(_entry("jaxflex vmap, one device", t, compile_s=c, disagreement=0.0))
         sharded, n_dev = _sharded_args([lam, k, eps])
         if sharded:
-            c, x = compile_time(lambda sharded=sharded: vmapped(*sharded))
-            t = time_call(lambda sharded=sharded: vmapped(*sharded), sizes.slow_repeats, warmup=0)
+            sharded_ctrls = loop.controller.replace(gains=jf.SMCGains(*sharded))
+            c, x = compile_time(lambda sc=sharded_ctrls: vmapped(sc, ref))
+            t = time_call(lambda sc=sharded_ctrls: vmapped(sc, ref), sizes.slow_repeats, warmup=0)
             res["entries"].append(
                 _entry(
                     f"jaxflex vmap, sharded over {n_dev} CPU devices",
@@ -664,16 +672,6 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
             res["sharded_note"] = (
                 f"JAX sees {n_dev} device(s): start with --cpu-devices N (N > 1 dividing the batch) to shard"
             )
-        c, x = compile_time(lambda gj=gj: probe(*gj))
-        t = time_call(lambda gj=gj: probe(*gj), sizes.slow_repeats, warmup=0)
-        res["entries"].append(
-            _entry(
-                "probe: state-major batched RK4, one device (not jaxflex API)",
-                t,
-                compile_s=c,
-                disagreement=state_disagreement(x, x_ref, scale),
-            )
-        )
         if baselines:
             import numba
 
@@ -684,6 +682,7 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
                 _entry(
                     f"numba RK4 loop, prange over {numba.get_num_threads()} threads",
                     t,
+                    "baseline",
                     compile_s=c,
                     disagreement=state_disagreement(x, x_ref, scale),
                 )
@@ -694,36 +693,39 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
     return out
 
 
-def _tuning_start(problem: Any) -> jf.SMCGains:
-    """The tuner's starting gains: the paper's lam and k with eps from the problem's rule."""
-    paper = jf.SMCGains.paper(problem.model.n_modes)
-    return jf.SMCGains(paper.lam, paper.k, problem.eps_for(paper.k))
-
-
 def _problem(t_final: float | None) -> Any:
-    from .problem import default_problem
+    import tuning
 
-    return default_problem() if t_final is None else default_problem(t_final=t_final)
+    return tuning.default_problem() if t_final is None else tuning.default_problem(t_final=t_final)
 
 
 def row_gradient(sizes: Sizes) -> dict[str, Any]:
-    """Row 3: value_and_grad of the default tuning cost against a forward simulation and FD."""
-    from .cost import evaluate, simulate_gains
-    from .space import gain_space
+    """Row 3: value_and_grad of the default tuning cost against a forward simulation and FD.
+
+    The parameters are the tuner's: θ of ``tuning.gain_space(problem)`` (log-gains), mapped to
+    (controller, reference) by ``space.unflatten``; the cost is ``tuning.cost.evaluate``'s.
+    """
+    import tuning
+    from tuning.cost import evaluate, simulate_response
 
     problem = _problem(sizes.grad_t_final)
-    space = gain_space(problem, _tuning_start(problem))
-    theta0 = space.initial()
-    n_params = space.n_params
+    space = tuning.gain_space(problem)
+    theta0 = jnp.asarray(space.initial())
+    n_params = int(theta0.shape[0])
 
     def cost(theta):
-        return evaluate(problem, space.gains(theta))["cost"]
+        controller, reference = space.unflatten(theta)
+        return evaluate(problem, controller, reference=reference).cost
 
-    forward_sim = jax.jit(lambda theta: simulate_gains(problem, space.gains(theta)))
+    def response(theta):
+        controller, reference = space.unflatten(theta)
+        return simulate_response(problem, controller, reference=reference)
+
+    forward_sim = jax.jit(response)
     forward_cost = jax.jit(cost)
     value_and_grad = jax.jit(jax.value_and_grad(cost))
     basis = np.eye(n_params) * FD_STEP
-    probes = [jnp.asarray(theta0 + sign * basis[i]) for i in range(n_params) for sign in (1.0, -1.0)]
+    probes = [theta0 + sign * basis[i] for i in range(n_params) for sign in (1.0, -1.0)]
 
     def central_differences():
         values = [forward_cost(p) for p in probes]
@@ -734,7 +736,7 @@ def row_gradient(sizes: Sizes) -> dict[str, Any]:
         "dt": problem.dt,
         "n_steps": problem.n_steps,
         "n_params": n_params,
-        "params": space.names(),
+        "params": list(space.names()),
         "fd_step": FD_STEP,
         "entries": [],
     }
@@ -771,24 +773,24 @@ def row_gradient(sizes: Sizes) -> dict[str, Any]:
 
 def row_monte_carlo(sizes: Sizes) -> dict[str, Any]:
     """Row 4: ``tuning.monte_carlo`` with per-sample model builds, checked against direct simulations."""
-    from .montecarlo import monte_carlo
-    from .sampling import sample
+    import tuning
 
     problem = _problem(sizes.mc_t_final)
-    gains = _tuning_start(problem)
-    samples = sample(jax.random.key(0), sizes.mc_samples)
+    controller = problem.controller
+    samples = tuning.sample(jax.random.key(0), sizes.mc_samples)
     n_elements = int(problem.model.nodal.shape[0]) // 2 - 1  # nodal holds 2 dofs per node
+    n_modes = problem.model.n_modes
 
     def study():
         # One device: with several CPU devices (--cpu-devices) the sharded study does not
         # return on jax 0.10 (its result never becomes ready); the batch row shards instead.
-        return monte_carlo(gains, samples, problem, progress=False, devices=1)
+        return tuning.monte_carlo(controller, samples, problem, progress=False, devices=1)
 
     t_first = time.perf_counter()
     result = study()
     t_first = time.perf_counter() - t_first
     timing = time_call(study, sizes.mc_repeats, warmup=0)
-    builds = jax.jit(jax.vmap(lambda p: jf.build_model(p, n_elements, problem.model.n_modes)))
+    builds = jax.jit(jax.vmap(lambda p: jf.build_model(p, n_elements, n_modes)))
     c_build, _ = compile_time(lambda: builds(samples.params))
     t_build = time_call(lambda: builds(samples.params), sizes.repeats)
 
@@ -797,16 +799,14 @@ def row_monte_carlo(sizes: Sizes) -> dict[str, Any]:
     checked = sorted({0, sizes.mc_samples // 2, sizes.mc_samples - 1})
     for i in checked:
         params_i = jax.tree_util.tree_map(lambda a, i=i: a[i], samples.params)
-        plant = jf.build_model(params_i, n_elements, problem.model.n_modes)
+        plant = jf.build_model(params_i, n_elements, n_modes)
         traj = jf.simulate(
-            problem.model,
-            problem.decoupling,
-            gains,
-            problem.y_ref,
+            plant,
+            controller,
+            problem.reference,
             t_final=problem.t_final,
             dt=problem.dt,
-            switching=problem.switching,
-            plant=plant,
+            u_limit=problem.limits if problem.saturate else None,
         )
         for key, direct in (
             ("peak_voltage_V", jf.peak_voltage(traj)),
@@ -1070,6 +1070,8 @@ def format_table(results: dict[str, Any]) -> str:
         for e in b["entries"]:
             e = {**e, "name": f"[{b['batch']}] {e['name']}"}
             line("2", e, f"{e['ns_per_trajectory_step']:.1f} ns/tr", f"{e['median_s'] / base:.2f}x", e["disagreement"])
+    if rows.get("batch", {}).get("note"):
+        lines.append(f"     note: {rows['batch']['note']}")
     if "gradient" in rows:
         r = rows["gradient"]
         base = _by_name(r["entries"], "forward simulation")["median_s"]
@@ -1130,7 +1132,182 @@ def _configure_cpu_devices(n: int) -> str | None:
     return None
 
 
+# --------------------------------------------------------------------------------------
+# Before / after
+
+
+COMPARE_TOLERANCE = 0.10
+"""A jaxflex entry whose median is more than this fraction slower than the old one is flagged."""
+
+
+def _flat_entries(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every timed entry of a results dict as (row, batch, name, kind, median_s); old files lack ``kind``."""
+    rows = results.get("rows", {})
+    out = []
+
+    def add(row, e, batch=None):
+        out.append(
+            {
+                "row": row,
+                "batch": batch,
+                "name": e["name"],
+                "kind": e.get("kind"),
+                "median_s": float(e["median_s"]),
+                "min_s": float(e.get("min_s", e["median_s"])),
+            }
+        )
+
+    for e in (rows.get("single") or {}).get("entries", []):
+        add("single", e)
+    for b in (rows.get("batch") or {}).get("batches", []):
+        for e in b["entries"]:
+            add("batch", e, int(b["batch"]))
+    for row in ("gradient", "monte_carlo"):
+        for e in (rows.get(row) or {}).get("entries", []):
+            add(row, e)
+    tune = rows.get("tune")
+    if tune:
+        add("tune", {"name": tune["command"], "kind": "jaxflex", "median_s": tune["wall_s"]})
+    return out
+
+
+def _plain(value: Any) -> Any:
+    """``value`` as it reads back from JSON (tuples become lists)."""
+    import json
+
+    return json.loads(json.dumps(value))
+
+
+def compare_results(old: dict[str, Any], new: dict[str, Any], tolerance: float = COMPARE_TOLERANCE) -> dict[str, Any]:
+    """Match the entries of two runs by row, batch size and name; ratio = new median / old median
+    (``min_ratio``: the same of the fastest runs, less sensitive to a load spike).
+
+    Returns a JSON-ready dict: ``entries`` (matched, in the new run's order), ``only_old`` and
+    ``only_new`` (unmatched entries), ``slower`` (the jaxflex entries more than ``tolerance``
+    slower), ``max_jaxflex_ratio``, ``baseline_ratio_range`` (min and max new/old of the other
+    libraries' entries, whose code is the same in both runs: the noise of the pair),
+    ``sizes_match`` and the old run's date, machine load and wall.
+    """
+    old_entries = {(e["row"], e["batch"], e["name"]): e for e in _flat_entries(old)}
+    matched, only_new = [], []
+    for e in _flat_entries(new):
+        key = (e["row"], e["batch"], e["name"])
+        o = old_entries.pop(key, None)
+        if o is None:
+            only_new.append(e)
+            continue
+        new_median, new_min = e.pop("median_s"), e.pop("min_s")
+        matched.append(
+            {
+                **e,
+                "old_median_s": o["median_s"],
+                "new_median_s": new_median,
+                "ratio": new_median / o["median_s"] if o["median_s"] > 0 else math.inf,
+                "old_min_s": o["min_s"],
+                "new_min_s": new_min,
+                "min_ratio": new_min / o["min_s"] if o["min_s"] > 0 else math.inf,
+            }
+        )
+    jaxflex_ratios = [m["ratio"] for m in matched if m["kind"] == "jaxflex"]
+    # Other libraries' loops run the same code before and after: their spread is the noise of the pair.
+    control = [m["ratio"] for m in matched if m["kind"] == "baseline"]
+    old_machine = old.get("machine", {})
+    return {
+        "old_date": old.get("date"),
+        "old_load_average": [old.get("load_average_start"), old.get("load_average_end")],
+        "old_wall_s": old.get("wall_s"),
+        "old_cpu": old_machine.get("cpu"),
+        "sizes_match": _plain(old.get("sizes")) == _plain(new.get("sizes")),
+        "tolerance": tolerance,
+        "entries": matched,
+        "only_old": list(old_entries.values()),
+        "only_new": only_new,
+        "max_jaxflex_ratio": max(jaxflex_ratios) if jaxflex_ratios else None,
+        "baseline_ratio_range": [min(control), max(control)] if control else None,
+        "slower": [m for m in matched if m["kind"] == "jaxflex" and m["ratio"] > 1.0 + tolerance],
+    }
+
+
+def format_comparison(comparison: dict[str, Any]) -> str:
+    """The matched entries with the old and new medians and new/old, then the verdict."""
+    lines = []
+    header = f"{'row':<12} {'implementation':<66} {'old':>10} {'new':>10} {'new/old':>8} {'min n/o':>8}"
+    lines.append(header)
+    lines.append("-" * len(header))
+    for m in comparison["entries"]:
+        row = m["row"] if m["batch"] is None else f"{m['row']} {m['batch']}"
+        flag = " <-- slower" if m in comparison["slower"] else ""
+        lines.append(
+            f"{row:<12} {m['name'][:66]:<66} {_fmt_time(m['old_median_s']):>10} {_fmt_time(m['new_median_s']):>10} "
+            f"{m['ratio']:>7.2f}x {m['min_ratio']:>7.2f}x{flag}"
+        )
+    for e in comparison["only_old"]:
+        row = e["row"] if e["batch"] is None else f"{e['row']} {e['batch']}"
+        lines.append(f"{row:<12} {e['name'][:66]:<66} {_fmt_time(e['median_s']):>10} {'(gone)':>10}")
+    for e in comparison["only_new"]:
+        row = e["row"] if e["batch"] is None else f"{e['row']} {e['batch']}"
+        lines.append(f"{row:<12} {e['name'][:66]:<66} {'(new)':>10} {_fmt_time(e['median_s']):>10}")
+    lines.append("")
+    lines.append("old, new: medians; new/old: their ratio (judged); min n/o: the ratio of the fastest runs")
+    load = comparison["old_load_average"]
+    if all(v is not None for v in load):
+        lines.append(f"old run: {comparison['old_date']}, load average {load[0][0]:.2f} -> {load[1][0]:.2f}")
+    spread = comparison["baseline_ratio_range"]
+    if spread:
+        lines.append(
+            f"the other libraries' loops (the same code in both runs) moved by {spread[0]:.2f}x to {spread[1]:.2f}x: "
+            "the noise of this pair"
+        )
+    if not comparison["sizes_match"]:
+        lines.append("warning: the two runs used different sizes (quick / full / custom): ratios are not comparable")
+    tol = comparison["tolerance"]
+    if comparison["slower"]:
+        names = "; ".join(f"{m['name']} ({m['ratio']:.2f}x)" for m in comparison["slower"])
+        lines.append(f"jaxflex entries more than {tol:.0%} slower than before: {names}")
+    elif comparison["max_jaxflex_ratio"] is not None:
+        worst = comparison["max_jaxflex_ratio"]
+        lines.append(f"no jaxflex entry more than {tol:.0%} slower than before (largest new/old {worst:.2f}x)")
+    return "\n".join(lines)
+
+
+def comparison_markdown(comparison: dict[str, Any]) -> str:
+    """The comparison as a Markdown table (for the README): before, after and after/before per entry."""
+    lines = [
+        "| Row | Implementation | Before (median) | After (median) | After/before | Fastest runs, after/before |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    number = {name: str(i + 1) for i, name in enumerate(ROWS)}
+    for m in comparison["entries"]:
+        row = number.get(m["row"], m["row"])
+        name = m["name"] if m["batch"] is None else f"B = {m['batch']}: {m['name']}"
+        lines.append(
+            f"| {row} | {name} | {_fmt_time(m['old_median_s'])} | {_fmt_time(m['new_median_s'])} | "
+            f"{m['ratio']:.2f}× | {m['min_ratio']:.2f}× |"
+        )
+    for e in comparison["only_old"]:
+        name = e["name"] if e["batch"] is None else f"B = {e['batch']}: {e['name']}"
+        lines.append(f"| {number.get(e['row'], e['row'])} | {name} | {_fmt_time(e['median_s'])} | removed | | |")
+    for e in comparison["only_new"]:
+        name = e["name"] if e["batch"] is None else f"B = {e['batch']}: {e['name']}"
+        lines.append(f"| {number.get(e['row'], e['row'])} | {name} | new | {_fmt_time(e['median_s'])} | | |")
+    return "\n".join(lines) + "\n"
+
+
+def _load_results(path: str | os.PathLike) -> dict[str, Any]:
+    import json
+
+    path = pathlib.Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"bench: cannot read --compare {path}: {exc}") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("rows"), dict):
+        raise ValueError(f"bench: --compare {path} is not a bench.json (no 'rows')")
+    return data
+
+
 def _run_cli(args: argparse.Namespace) -> int:
+    old = _load_results(args.compare) if args.compare else None  # before the long run
     note = _configure_cpu_devices(args.cpu_devices) if args.cpu_devices else None
     if note:
         print(f"bench: {note}", file=sys.stderr)
@@ -1138,6 +1315,14 @@ def _run_cli(args: argparse.Namespace) -> int:
     rows = ROWS if args.rows is None else tuple(r.strip() for r in args.rows.split(","))
     results = run_benchmarks(sizes, args.out, baselines=not args.no_baselines, rows=rows)
     print(format_table(results))
+    if old is not None:
+        results["comparison"] = {"old_file": str(args.compare), **compare_results(old, results)}
+        jf.io.atomic_write_json(pathlib.Path(args.out) / "bench.json", results)
+        print()
+        print(f"against {args.compare}:")
+        print(format_comparison(results["comparison"]))
+        (pathlib.Path(args.out) / "comparison.md").write_text(comparison_markdown(results["comparison"]))
+        print(f"wrote {pathlib.Path(args.out) / 'comparison.md'}")
     print(f"wrote {pathlib.Path(args.out) / 'bench.json'}")
     if not results["all_agree"]:
         print("bench: error: the implementations disagree (see 'agreement' in bench.json)", file=sys.stderr)
@@ -1157,6 +1342,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--rows", default=None, help=f"comma-separated subset of {','.join(ROWS)} (default: all)")
     p.add_argument(
+        "--compare",
+        default=None,
+        metavar="OLD_BENCH_JSON",
+        help="an earlier run's bench.json: add its medians and new/old per entry (matched by name) to the output",
+    )
+    p.add_argument(
         "--cpu-devices",
         type=int,
         default=os.cpu_count() or 1,
@@ -1165,7 +1356,17 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=_run_cli)
 
 
-if __name__ == "__main__":  # pragma: no cover
-    from jaxflex.cli import main
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m benchmarks.bench [options]``: the ``bench`` subcommand alone."""
+    parser = argparse.ArgumentParser(prog="jaxflex")
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["bench", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.func(args)
+    except ValueError as exc:
+        print(f"jaxflex bench: error: {exc}", file=sys.stderr)
+        return 2
 
-    sys.exit(main(["bench", *sys.argv[1:]]))
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -2,7 +2,8 @@
 
 One step is what ``tuning.tune(..., plants=...)`` repeats: the value and the reverse-mode
 gradient of ``tuning.robust_cost`` over a batch of sampled plants, over the full horizon.
-Each configuration runs in a fresh Python process, so that its peak resident set size
+Each configuration runs in a fresh Python process (``python -m benchmarks._robust_memory_child``,
+a module of its own), so that its peak resident set size
 (``resource.getrusage``, the high-water mark of the whole process: JAX, XLA's compiled
 code, the plants and the step) belongs to it alone. The child processes run on the CPU
 unless ``JAX_PLATFORMS`` says otherwise. Prints one table and writes
@@ -21,38 +22,23 @@ import subprocess
 import sys
 import time
 
-from .montecarlo_cli import _positive_int
+CHILD_MODULE = "benchmarks._robust_memory_child"
+"""The module each configuration runs in a fresh process (``python -m``)."""
 
-_CHILD = r"""
-import json, resource, sys, time
-import jax
-import jaxflex as jf
-import tuning
-from tuning.montecarlo import build_plants, robust_cost
-cfg = json.loads(sys.argv[1])
 
-def rss_mib():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
-problem = tuning.default_problem(t_final=cfg["t_final"], dt=cfg["dt"], saturate=True)
-gains = jf.SMCGains.create(cfg["lam"], cfg["k"], cfg["eps"])
-samples = tuning.sample(jax.random.key(cfg["seed"]), cfg["plants"])
-plants = jax.block_until_ready(build_plants(samples.params))
-before = rss_mib()
-step = jax.jit(jax.value_and_grad(
-    lambda g: robust_cost(g, problem, plants, risk=cfg["risk"], chunk_size=cfg["chunk_size"],
-                          checkpoint=cfg["checkpoint"])))
-t0 = time.perf_counter()
-value, grad = jax.block_until_ready(step(gains))
-first = time.perf_counter() - t0
-t0 = time.perf_counter()
-jax.block_until_ready(step(gains))
-second = time.perf_counter() - t0
-print("RESULT " + json.dumps({"rss_before_step_MiB": before, "peak_rss_MiB": rss_mib(), "first_step_s": first,
-                              "step_s": second, "value": float(value),
-                              "grad_finite": bool(all(bool(jax.numpy.all(jax.numpy.isfinite(x)))
-                                                      for x in jax.tree_util.tree_leaves(grad)))}))
-"""
+
+def child_command(cfg: dict) -> list[str]:
+    """The command line of the child process that measures configuration ``cfg``."""
+    return [sys.executable, "-m", CHILD_MODULE, json.dumps(cfg)]
 
 
 def register(subparsers) -> None:
@@ -91,11 +77,10 @@ def run(args: argparse.Namespace) -> int:
     for ckpt in checkpoints:
         for n in args.plants:
             for chunk in args.chunk_size:
-                cfg = {"plants": n, "chunk_size": chunk, "risk": args.risk, "t_final": args.t_final, "dt": args.dt,
-                       "checkpoint": ckpt, "seed": 1, **gains}  # fmt: skip
+                cfg = {"plants": n, "chunk_size": chunk, "risk": args.risk, "cvar_alpha": 0.9,
+                       "t_final": args.t_final, "dt": args.dt, "checkpoint": ckpt, "seed": 1, **gains}  # fmt: skip
                 t0 = time.perf_counter()
-                proc = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(cfg)], env=env, cwd=root,
-                                      capture_output=True, text=True)  # fmt: skip
+                proc = subprocess.run(child_command(cfg), env=env, cwd=root, capture_output=True, text=True)
                 line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
                 if proc.returncode != 0 or line is None:
                     tail = (proc.stderr or proc.stdout)[-600:]
