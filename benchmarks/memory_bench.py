@@ -22,18 +22,10 @@ import subprocess
 import sys
 import time
 
+from tuning.montecarlo.cli import _positive_int
+
 CHILD_MODULE = "benchmarks._robust_memory_child"
 """The module each configuration runs in a fresh process (``python -m``)."""
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
 
 
 def child_command(cfg: dict) -> list[str]:

@@ -45,7 +45,8 @@ class Recorder:
         return x
 
     def finish(self, loop: Any, carry: Any, x_final: jax.Array, emitted: Any) -> Any:
-        raise NotImplementedError
+        # The protocol's one required method: what the run returns.
+        raise NotImplementedError(f"{type(self).__name__} must implement finish(loop, carry, x_final, emitted)")
 
     def check(self, n_steps: int) -> None:
         """Raise ``ValueError`` if the recorder cannot record ``n_steps`` steps."""

@@ -18,7 +18,8 @@ class Controller:
     """
 
     def __call__(self, t: jax.Array, x: jax.Array, reference: Any) -> tuple[jax.Array, Any]:
-        raise NotImplementedError
+        # The protocol's one required method: a subclass is the control law.
+        raise NotImplementedError(f"{type(self).__name__} must implement __call__(t, x, reference) -> (u, aux)")
 
     def validate(self, plant: Any) -> None:
         """Raise ``ValueError`` naming a setting that does not fit ``plant`` (a ``Model``).

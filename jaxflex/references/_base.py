@@ -20,7 +20,8 @@ class Reference:
     """
 
     def __call__(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        raise NotImplementedError
+        # The protocol's one required method: a subclass is the reference.
+        raise NotImplementedError(f"{type(self).__name__} must implement __call__(t) -> (r, r_dot, r_ddot)")
 
     def validate(self, n_outputs: int) -> None:
         """Raise ``ValueError`` for a reference that does not fit ``n_outputs`` outputs.

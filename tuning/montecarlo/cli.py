@@ -22,9 +22,13 @@ import numpy as np
 
 
 def _positive_int(text: str) -> int:
-    value = int(text)
+    """argparse type of a count >= 1 (shared by ``jaxflex montecarlo`` and ``jaxflex robust-memory``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
 
 
