@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 
-from tuning.montecarlo.cli import _positive_int
+from tuning.argtypes import positive_int
 
 CHILD_MODULE = "benchmarks._robust_memory_child"
 """The module each configuration runs in a fresh process (``python -m``)."""
@@ -39,8 +39,8 @@ def register(subparsers) -> None:
         help="peak memory and time of one robust tuning step (value and gradient over sampled plants)",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("--plants", type=_positive_int, nargs="+", default=[256], help="batch sizes (default 256)")
-    p.add_argument("--chunk-size", type=_positive_int, nargs="+", default=[8], help="plants per chunk (default 8)")
+    p.add_argument("--plants", type=positive_int, nargs="+", default=[256], help="batch sizes (default 256)")
+    p.add_argument("--chunk-size", type=positive_int, nargs="+", default=[8], help="plants per chunk (default 8)")
     p.add_argument("--risk", choices=("mean", "cvar", "pass"), default="pass", help="risk measure (default pass)")
     p.add_argument("--t-final", type=float, default=40.0, help="horizon [s] (default 40, the tuning problem's)")
     p.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1 ms)")

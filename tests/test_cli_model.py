@@ -5,9 +5,11 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 import jaxflex as jf
 from jaxflex import cli
+from tuning.argtypes import non_negative_int, positive_int
 
 
 def test_model_json_matches_the_api(capsys):
@@ -36,3 +38,16 @@ def test_console_script_reports_bad_input_with_exit_code_2():
     assert proc.returncode == 2
     assert "n_elements must be an integer >= 4" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_count_options_refuse_bad_values_with_the_range(capsys):
+    assert positive_int("3") == 3 and non_negative_int("0") == 0
+    for argv, message in (
+        (["montecarlo", "--samples", "0"], "argument --samples: must be >= 1, got 0"),
+        (["robust-memory", "--plants", "x"], "argument --plants: expected an integer >= 1, got 'x'"),
+        (["tune", "--iterations", "-1"], "argument --iterations: must be >= 0, got -1"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(argv)
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err

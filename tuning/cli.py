@@ -34,6 +34,7 @@ import numpy as np
 
 import jaxflex as jf
 
+from .argtypes import non_negative_int, positive_int
 from .baseline import METHODS, search
 from .config import load_config, problem_from_config, tuner_kwargs
 from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
@@ -71,23 +72,6 @@ def _history_record(result, s: dict) -> dict:
         "tuned_feasible": s["tuned"]["feasible"],
         "history": result.history,
     }
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    v = _non_negative_int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
 
 
 def _check_robust_args(args: argparse.Namespace) -> None:
@@ -451,14 +435,14 @@ def register(subparsers) -> None:
     p.add_argument("--config", help="TOML file (see tuning/config.py); default: the 45 deg slew job")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
-    p.add_argument("--iterations", type=_non_negative_int, help="override tuner.iterations")
+    p.add_argument("--iterations", type=non_negative_int, help="override tuner.iterations")
     p.add_argument("--optimizer", choices=("adam", "lbfgs"), help="override tuner.optimizer")
     p.add_argument("--tune-eps", action="store_true", help="also tune each channel's switching rate k/eps")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     r = p.add_argument_group("robust tuning")
     r.add_argument(
         "--robust",
-        type=_positive_int,
+        type=positive_int,
         metavar="N",
         help="tune on N plants drawn from the --uncertainty distribution (saturated); compare on held-out plants",
     )
@@ -469,9 +453,9 @@ def register(subparsers) -> None:
         help="risk over the training plants: pass (the soft failure rate, default), mean or cvar",
     )
     r.add_argument("--cvar-alpha", type=float, help="CVaR level in [0, 1) with --risk cvar (default 0.9)")
-    r.add_argument("--holdout", type=_positive_int, help="held-out plants for the comparison (default 256)")
+    r.add_argument("--holdout", type=positive_int, help="held-out plants for the comparison (default 256)")
     r.add_argument("--holdout-seed", type=int, help="PRNG seed of the held-out plants (default seed + 1)")
-    r.add_argument("--chunk-size", type=_positive_int, help="plants per checkpointed chunk (default 8)")
+    r.add_argument("--chunk-size", type=positive_int, help="plants per checkpointed chunk (default 8)")
     add_uncertainty_args(p)  # training and held-out plants
     p.set_defaults(func=_run_tune)
 
@@ -484,7 +468,7 @@ def register(subparsers) -> None:
     s.add_argument("--format", choices=("csv", "npz"), default="csv", help="raw numbers (default csv)")
     s.add_argument("--baseline", choices=("none", *METHODS), default="none", help="gradient-free search to compare")
     s.add_argument("--baseline-budget", type=int, default=3000, help="simulations per baseline run (default 3000)")
-    s.add_argument("--seeds", type=_non_negative_int, default=3, help="baseline runs with seeds 0..N-1 (default 3)")
+    s.add_argument("--seeds", type=non_negative_int, default=3, help="baseline runs with seeds 0..N-1 (default 3)")
     s.add_argument("--chunk", type=int, default=32, help="points per vmapped batch (default 32)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_run_sweep)

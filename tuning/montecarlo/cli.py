@@ -20,16 +20,7 @@ from typing import Any
 
 import numpy as np
 
-
-def _positive_int(text: str) -> int:
-    """argparse type of a count >= 1 (shared by ``jaxflex montecarlo`` and ``jaxflex robust-memory``)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+from ..argtypes import positive_int
 
 
 def register(subparsers) -> None:
@@ -38,7 +29,7 @@ def register(subparsers) -> None:
         help="Monte Carlo robustness of the decoupled SMC over sampled plants (pass rate, statistics, plots)",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("--samples", type=_positive_int, default=4096, help="number of sampled plants (default 4096)")
+    p.add_argument("--samples", type=positive_int, default=4096, help="number of sampled plants (default 4096)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed: same seed, same numbers (default 0)")
     p.add_argument(
         "--gains",
@@ -50,7 +41,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
     p.add_argument("--t-final", type=float, default=None, help="horizon [s] (default: the tuning problem's, 40 s)")
     p.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: the tuning problem's, 1 ms)")
-    p.add_argument("--batch-size", type=_positive_int, default=1024, help="samples per compiled batch (1024)")
+    p.add_argument("--batch-size", type=positive_int, default=1024, help="samples per compiled batch (1024)")
     p.add_argument("--engine", choices=("stream", "simulate"), default="stream", help="integration engine")
     add_uncertainty_args(p)
     p.add_argument("--tip-deflection-mm", type=float, default=0.0, help="spread of an initial tip deflection [mm]")
@@ -63,13 +54,13 @@ def register(subparsers) -> None:
     p.add_argument("--saturate", action="store_true", help="clip the applied voltages at the limits")
     p.add_argument(
         "--host-devices",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="on a CPU, split it into this many JAX devices (default 1; more can deadlock XLA 0.10's CPU runtime)",
     )
     p.add_argument(
         "--screen",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         metavar="M",
         help="also screen one source of uncertainty at a time, M samples each (screen.json, screen.png)",
