@@ -37,14 +37,19 @@ from ._metrics import peak_voltage as peak_voltage
 from ._metrics import reaching_time as reaching_time
 from ._metrics import settle_time as settle_time
 from ._metrics import slew as slew
+from ._metrics import slew_time as slew_time
+from ._metrics import tip_deflection as tip_deflection
 from ._metrics import trajectory_metrics as trajectory_metrics
 from ._recorders import Recorder as Recorder
 from ._recorders import RunningMetrics as RunningMetrics
 from ._recorders import Store as Store
 from ._trajectory import Trajectory as Trajectory
+from .controllers import LQR as LQR
+from .controllers import CollocatedSMC as CollocatedSMC
 from .controllers import Controller as Controller
 from .controllers import DecoupledSMC as DecoupledSMC
 from .controllers import JointLinearisedSMC as JointLinearisedSMC
+from .controllers import PartialSMC as PartialSMC
 from .controllers._decoupling import Decoupling as Decoupling
 from .controllers._decoupling import DecouplingError as DecouplingError
 from .controllers._decoupling import decouple as decouple
@@ -57,15 +62,19 @@ from .controllers._smc import switch as switch
 from .plant import LinkParams as LinkParams
 from .plant import Model as Model
 from .plant import build_model as build_model
+from .references import QuinticSlew as QuinticSlew
 from .references import Reference as Reference
 from .references import Setpoint as Setpoint
+from .references import ShapedSlew as ShapedSlew
 from .references import as_reference as as_reference
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "LQR",
     "RK4_STABILITY_LIMIT",
     "SWITCHING",
+    "CollocatedSMC",
     "Controller",
     "DecoupledSMC",
     "Decoupling",
@@ -74,12 +83,15 @@ __all__ = [
     "LinkParams",
     "Metrics",
     "Model",
+    "PartialSMC",
+    "QuinticSlew",
     "Recorder",
     "Reference",
     "RunningMetrics",
     "SMCGains",
     "SensorNoise",
     "Setpoint",
+    "ShapedSlew",
     "Spec",
     "Store",
     "Trajectory",
@@ -102,7 +114,9 @@ __all__ = [
     "settle_time",
     "simulate",
     "slew",
+    "slew_time",
     "sliding_surface",
     "switch",
+    "tip_deflection",
     "trajectory_metrics",
 ]

@@ -1,8 +1,9 @@
 """Performance measures of a closed-loop response and the pass criteria (pure JAX).
 
 ``Metrics`` is the one record every report of jaxflex quotes: peak commanded voltage per
-input, joint settle time, peak modal tip contribution, final error and the step at which
-the loop diverged. ``trajectory_metrics`` measures it on a stored ``Trajectory``
+input, joint settle time, slew time (joint settled and tip deflection inside its band),
+peak modal tip contribution, peak tip deflection, final error and the step at which the
+loop diverged. ``trajectory_metrics`` measures it on a stored ``Trajectory``
 (resolution ``dt * every``); ``jaxflex.RunningMetrics`` measures the same quantities in
 the integrator's carry at every step, without storing the response. ``Spec`` holds the
 pass criteria, shared by the tuning cost (its smooth pass margin) and Monte Carlo (its
@@ -10,6 +11,9 @@ pass/fail count).
 
 The joint error is measured against the reference, e(t) = y_1(t) - r_1(t), and the
 settling band is ``tol`` times the slew |r_1(T) - y_1(0)| (the joint move asked for).
+The tip deflection is w(L, t) = sum_i phi_i(L) a_i(t), the sum of the modal outputs; the
+slew is done once the joint is inside its band and |w(L)| <= ``tip_tol_m`` (0.1 mm by
+default) from then on, and the slew time is the last time either condition fails.
 """
 
 from __future__ import annotations
@@ -37,6 +41,10 @@ class Metrics:
             ``inf``: still outside at the horizon).
         max_modal_tip_m: max_t |phi_i(L) a_i(t)|, the peak modal contributions to the tip
             [m], shape (n_modes,).
+        slew_time_s: last time [s] the joint is outside the settling band or the tip
+            deflection |w(L)| = |sum_i phi_i(L) a_i| exceeds the tip band (0: never; ``inf``:
+            the slew is not done at the horizon).
+        max_tip_m: max_t |w(L, t)|, the peak tip deflection [m].
         final_error_m: y(T) - r(T) per output [m], shape (n_outputs,).
         diverged_step: the RK4 step at which the state or an output became non-finite or
             exceeded ``explode_m`` (-1: it did not), int32.
@@ -45,6 +53,8 @@ class Metrics:
     peak_voltage_V: jax.Array
     settle_time_s: jax.Array
     max_modal_tip_m: jax.Array
+    slew_time_s: jax.Array
+    max_tip_m: jax.Array
     final_error_m: jax.Array
     diverged_step: jax.Array
 
@@ -61,6 +71,11 @@ def peak_voltage(traj: Trajectory) -> jax.Array:
 def max_modal_tip(traj: Trajectory) -> jax.Array:
     """max_t |phi_i(L) a_i(t)|, the peak modal contributions to the tip [m], shape (n_modes,)."""
     return jnp.max(jnp.abs(traj.y[..., 1:]), axis=-2)
+
+
+def tip_deflection(traj: Trajectory) -> jax.Array:
+    """w(L, t) = sum_i phi_i(L) a_i(t), the tip deflection [m] at every sample."""
+    return jnp.sum(traj.y[..., 1:], axis=-1)
 
 
 def final_error(traj: Trajectory) -> jax.Array:
@@ -82,16 +97,27 @@ def settle_time(t: jax.Array, y: jax.Array, target: jax.Array, tol: float = 0.01
     (n_samples,).
     """
     scale = target if scale is None else scale
-    outside = jnp.abs(y - target) > tol * jnp.abs(scale)
-    idx = jnp.arange(y.shape[-1])
-    last = jnp.max(jnp.where(outside, idx, -1))
-    t_last = t[jnp.clip(last, 0, y.shape[-1] - 1)]
-    return jnp.where(last < 0, 0.0, jnp.where(last == y.shape[-1] - 1, jnp.inf, t_last))
+    return _last_time(t, jnp.abs(y - target) > tol * jnp.abs(scale))
 
 
 def joint_settle_time(traj: Trajectory, tol: float = 0.01) -> jax.Array:
     """Settle time [s] of the joint: last time |y_1 - r_1(t)| > tol * |slew|."""
     return settle_time(traj.t, traj.y[:, 0], traj.r[:, 0], tol, slew(traj))
+
+
+def _last_time(t: jax.Array, outside: jax.Array) -> jax.Array:
+    """Last sample time where ``outside`` holds: 0 if never, ``inf`` at the last sample."""
+    idx = jnp.arange(outside.shape[-1])
+    last = jnp.max(jnp.where(outside, idx, -1))
+    t_last = t[jnp.clip(last, 0, outside.shape[-1] - 1)]
+    return jnp.where(last < 0, 0.0, jnp.where(last == outside.shape[-1] - 1, jnp.inf, t_last))
+
+
+def slew_time(traj: Trajectory, tol: float = 0.01, tip_tol_m: float = 1e-4) -> jax.Array:
+    """Slew time [s]: last time the joint is outside ``tol`` of the slew or |w(L)| > ``tip_tol_m``."""
+    outside = jnp.abs(traj.y[:, 0] - traj.r[:, 0]) > tol * jnp.abs(slew(traj))
+    outside |= jnp.abs(tip_deflection(traj)) > tip_tol_m
+    return _last_time(traj.t, outside)
 
 
 def reaching_time(t: jax.Array, s: jax.Array, band: jax.Array) -> jax.Array:
@@ -105,8 +131,11 @@ def reaching_time(t: jax.Array, s: jax.Array, band: jax.Array) -> jax.Array:
     return jnp.where(jnp.any(inside), t[first], jnp.inf)
 
 
-def trajectory_metrics(traj: Trajectory, tol: float = 0.01, explode_m: float = math.inf, every: int = 1) -> Metrics:
-    """``Metrics`` of a stored trajectory (``every``: steps per stored sample, for ``diverged_step``)."""
+def trajectory_metrics(
+    traj: Trajectory, tol: float = 0.01, explode_m: float = math.inf, every: int = 1, tip_tol_m: float = 1e-4
+) -> Metrics:
+    """``Metrics`` of a stored trajectory (``every``: steps per stored sample, for ``diverged_step``;
+    ``tol``: the joint's settling band, a fraction of the slew; ``tip_tol_m``: the tip band [m])."""
     finite = jnp.all(jnp.isfinite(traj.x), axis=-1) & jnp.all(jnp.isfinite(traj.u), axis=-1)
     bad = ~finite | jnp.any(jnp.abs(traj.y) > explode_m, axis=-1)
     diverged_step = jnp.where(jnp.any(bad), jnp.argmax(bad) * every, -1).astype(jnp.int32)
@@ -114,6 +143,8 @@ def trajectory_metrics(traj: Trajectory, tol: float = 0.01, explode_m: float = m
         peak_voltage_V=peak_voltage(traj),
         settle_time_s=joint_settle_time(traj, tol),
         max_modal_tip_m=max_modal_tip(traj),
+        slew_time_s=slew_time(traj, tol, tip_tol_m),
+        max_tip_m=jnp.max(jnp.abs(tip_deflection(traj)), axis=-1),
         final_error_m=final_error(traj),
         diverged_step=diverged_step,
     )
@@ -126,17 +157,21 @@ class Spec:
     Attributes:
         u_limit_V: limit of each commanded voltage [V] per input [motor, pzt1, ...]
             (``None``: the problem's limits, by default motor 10 V, PZT 200 V).
-        settle_time_s: latest allowed joint settle time [s] (``None``: settled within the
-            horizon, i.e. inside the band at the end and from some time on).
+        settle_time_s: latest allowed slew time [s]: the joint inside its band and, with
+            ``tip_tol_m``, the tip deflection inside its band from then on (``None``: done
+            within the horizon).
         max_modal_tip_m: largest allowed peak modal tip contribution |phi_i(L) a_i| [m],
             every mode (default 5 mm).
-        settle_tol: the settling band, a fraction of the slew (0.01 = 1 %).
+        settle_tol: the joint's settling band, a fraction of the slew (0.01 = 1 %).
+        tip_tol_m: the tip band [m]: the slew is done once |w(L)| = |sum_i phi_i(L) a_i|
+            stays below it (default 0.1 mm); ``None`` judges the joint alone (its settle time).
     """
 
     u_limit_V: Sequence[float] | None = None
     settle_time_s: float | None = None
     max_modal_tip_m: float = 5e-3
     settle_tol: float = 0.01
+    tip_tol_m: float | None = 1e-4
 
     def resolved(self, u_limit: Any, t_final: float) -> Spec:
         """This spec with ``u_limit_V`` filled in from ``u_limit`` (per input) and checked."""
@@ -151,10 +186,21 @@ class Spec:
             raise ValueError(f"Spec.max_modal_tip_m must be finite and > 0, got {self.max_modal_tip_m!r}")
         if not (0 < self.settle_tol <= 0.5):
             raise ValueError(f"Spec.settle_tol must lie in (0, 0.5], got {self.settle_tol!r}")
+        if self.tip_tol_m is not None and not (math.isfinite(self.tip_tol_m) and self.tip_tol_m > 0):
+            raise ValueError(f"Spec.tip_tol_m must be None or finite and > 0 [m], got {self.tip_tol_m!r}")
         return dataclasses.replace(self, u_limit_V=tuple(float(v) for v in limits))
 
     def settle_max(self, t_final: float) -> float:
         return t_final if self.settle_time_s is None else float(self.settle_time_s)
+
+    @property
+    def recorder_tip_tol_m(self) -> float:
+        """The tip band the metrics are measured with (0.1 mm when the spec ignores the tip)."""
+        return 1e-4 if self.tip_tol_m is None else float(self.tip_tol_m)
+
+    def done_time(self, m: Metrics) -> jax.Array:
+        """The time [s] the spec judges: ``slew_time_s`` with a tip band, else ``settle_time_s``."""
+        return m.settle_time_s if self.tip_tol_m is None else m.slew_time_s
 
     def passed(self, m: Metrics, t_final: float) -> jax.Array:
         """True where a response passes (works on batches; a diverged response fails)."""
@@ -162,7 +208,8 @@ class Spec:
         limits = jnp.broadcast_to(jnp.asarray(self.u_limit_V, dtype=m.peak_voltage_V.dtype), m.peak_voltage_V.shape)
         ok = ~m.diverged
         ok &= jnp.all(m.peak_voltage_V <= limits, axis=-1)
-        ok &= jnp.isfinite(m.settle_time_s) & (m.settle_time_s <= self.settle_max(t_final))
+        done = self.done_time(m)
+        ok &= jnp.isfinite(done) & (done <= self.settle_max(t_final))
         ok &= jnp.all(m.max_modal_tip_m <= self.max_modal_tip_m, axis=-1)
         return ok
 
@@ -170,8 +217,9 @@ class Spec:
         """Largest log-ratio of a criterion to its threshold (< 0: passes) [-], smooth in the response.
 
         The criteria: every peak commanded voltage within its limit, the joint inside the
-        settling band at the horizon (|e_1(T)| <= settle_tol |slew|), every peak modal tip
-        contribution below ``max_modal_tip_m``.
+        settling band at the horizon (|e_1(T)| <= settle_tol |slew|), with ``tip_tol_m`` the
+        tip deflection inside its band at the horizon, every peak modal tip contribution
+        below ``max_modal_tip_m``.
         """
         dtype = m.peak_voltage_V.dtype
         limits = jnp.broadcast_to(jnp.asarray(self.u_limit_V, dtype=dtype), m.peak_voltage_V.shape)
@@ -184,6 +232,16 @@ class Spec:
                 jnp.log(jnp.maximum(m.peak_voltage_V, tiny) / limits),
                 jnp.log(jnp.maximum(e1, tiny) / band),
                 jnp.log(jnp.maximum(m.max_modal_tip_m, tiny) / self.max_modal_tip_m),
+                *(
+                    []
+                    if self.tip_tol_m is None
+                    else [
+                        jnp.log(
+                            jnp.maximum(jnp.abs(jnp.sum(m.final_error_m[..., 1:], -1, keepdims=True)), tiny)
+                            / self.tip_tol_m
+                        )
+                    ]
+                ),
             ],
             axis=-1,
         )
@@ -195,4 +253,5 @@ class Spec:
             "settle_time_s": self.settle_time_s,
             "max_modal_tip_m": self.max_modal_tip_m,
             "settle_tol": self.settle_tol,
+            "tip_tol_m": self.tip_tol_m,
         }

@@ -7,7 +7,7 @@ the step's first stage (the controller at t_i on the measured state). Two are bu
 * ``Store(every)`` keeps every ``every``-th state and returns a ``Trajectory`` (memory
   ~ horizon / every); the commands and ``aux`` at the stored samples are recomputed after
   the loop from the stored states.
-* ``RunningMetrics(tol, explode_m)`` keeps only the running measures of ``Metrics`` in the
+* ``RunningMetrics(tol, explode_m, tip_tol_m)`` keeps only the running measures of ``Metrics`` in the
   scan carry (memory independent of the horizon, resolution dt) and returns ``Metrics``.
 """
 
@@ -86,11 +86,13 @@ class RunningMetrics(Recorder):
         tol: the settling band, a fraction of the slew |r_1(T) - y_1(0)| (0.01).
         explode_m: |output| [m] beyond which the run counts as diverged (default: only a
             non-finite state, output or command counts).
+        tip_tol_m: the tip band of the slew time [m] (1e-4: 0.1 mm).
     """
 
     tol: float = 0.01
     explode_m: float = math.inf
     every: None = None
+    tip_tol_m: float = 1e-4
 
     def _band(self, loop: Any) -> jax.Array:
         r_final = loop.reference(loop.n_steps * loop.dt)[0][0]
@@ -101,36 +103,47 @@ class RunningMetrics(Recorder):
         n_in, n_modes = loop.u_limit.shape[0], loop.plant_C.shape[0] - 1
         zero = jnp.zeros((), jnp.int32)
         y0 = loop.plant_C @ loop.x0
-        return (y0, jnp.zeros(n_in, dtype), jnp.zeros(n_modes, dtype), zero - 1, zero - 1, self._band(loop))
+        peaks = (jnp.zeros(n_in, dtype), jnp.zeros(n_modes, dtype), jnp.zeros((), dtype))
+        return (y0, peaks, (zero - 1, zero - 1), zero - 1, self._band(loop))
 
     def _measure(self, loop, carry, i, y, u):
-        _, peak_u, peak_modal, last_out, _, band = carry
-        peak_u = jnp.maximum(peak_u, jnp.abs(u))
-        peak_modal = jnp.maximum(peak_modal, jnp.abs(y[1:]))
+        _, (peak_u, peak_modal, peak_tip), (last_out, last_slew), _, band = carry
+        tip = jnp.sum(y[1:])
+        peaks = (
+            jnp.maximum(peak_u, jnp.abs(u)),
+            jnp.maximum(peak_modal, jnp.abs(y[1:])),
+            jnp.maximum(peak_tip, jnp.abs(tip)),
+        )
         r = loop.reference(i * loop.dt)[0]
-        last_out = jnp.where(jnp.abs(y[0] - r[0]) > band, i, last_out)
-        return peak_u, peak_modal, last_out
+        joint_out = jnp.abs(y[0] - r[0]) > band
+        last_out = jnp.where(joint_out, i, last_out)
+        last_slew = jnp.where(joint_out | (jnp.abs(tip) > self.tip_tol_m), i, last_slew)
+        return peaks, (last_out, last_slew)
 
     def update(self, loop: Any, carry: Any, i: jax.Array, x: jax.Array, x_new: jax.Array, u: jax.Array) -> Any:
-        y, _, _, _, div_step, band = carry
-        peak_u, peak_modal, last_out = self._measure(loop, carry, i, y, u)
+        y, _, _, div_step, band = carry
+        peaks, lasts = self._measure(loop, carry, i, y, u)
         y_new = loop.plant_C @ x_new
         bad = ~jnp.all(jnp.isfinite(x_new)) | jnp.any(jnp.abs(y_new) > self.explode_m) | ~jnp.all(jnp.isfinite(u))
         div_step = jnp.where((div_step < 0) & bad, i + 1, div_step)
-        return (y_new, peak_u, peak_modal, last_out, div_step, band)
+        return (y_new, peaks, lasts, div_step, band)
 
     def finish(self, loop: Any, carry: Any, x_final: jax.Array, emitted: Any) -> Metrics:
         n = loop.n_steps
-        y, _, _, _, div_step, _ = carry
+        y, _, _, div_step, _ = carry
         u, _ = loop.command(jnp.asarray(n, jnp.int32), x_final)
-        peak_u, peak_modal, last_out = self._measure(loop, carry, n, y, u)
+        (peak_u, peak_modal, peak_tip), lasts = self._measure(loop, carry, n, y, u)
         dt = loop.dt
-        settle = jnp.where(last_out < 0, 0.0, jnp.where(last_out == n, jnp.inf, last_out * dt))
+        settle, slew = (
+            jnp.where(last < 0, 0.0, jnp.where(last == n, jnp.inf, last * dt)).astype(y.dtype) for last in lasts
+        )
         r_final = loop.reference(n * dt)[0]
         return Metrics(
             peak_voltage_V=peak_u,
-            settle_time_s=settle.astype(y.dtype),
+            settle_time_s=settle,
             max_modal_tip_m=peak_modal,
+            slew_time_s=slew,
+            max_tip_m=peak_tip,
             final_error_m=y - r_final,
             diverged_step=div_step,
         )

@@ -105,7 +105,7 @@ def test_cmaes_baseline_improves_and_counts_simulations(problem, base):
 
 def test_cli_sweep_writes_maps_and_numbers(tmp_path, capsys):
     cfg = tmp_path / "job.toml"
-    cfg.write_text("[problem]\nt_final = 0.5\n[tuner]\niterations = 2\n")
+    cfg.write_text("[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.5\n[tuner]\niterations = 2\n")
     tuned = tmp_path / "tune"
     assert main(["tune", "--config", str(cfg), "--out", str(tuned), "--quiet"]) == 0
     out = tmp_path / "sweep"

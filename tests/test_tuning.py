@@ -515,7 +515,7 @@ def test_config_errors_exit_2_naming_the_key(tmp_path, capsys, text, needle):
 def test_config_builds_the_problem_and_its_starting_controller(tmp_path):
     from tuning.config import load_config, problem_from_config
 
-    text = "[problem]\nt_final = 0.5\neps_rule = 'fixed'\n[cost]\nsettle_tol = 0.02\n"
+    text = "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.5\neps_rule = 'fixed'\n[cost]\nsettle_tol = 0.02\n"
     text += "[initial]\nlam = [1.0, 2.0, 3.0]\nk = [0.5, 0.1, 0.01]\neps = [1e-3, 1e-4, 1e-5]\n"
     problem = problem_from_config(load_config(_write(tmp_path, text)))
     assert problem.spec.settle_tol == 0.02 and problem.t_final == 0.5
@@ -524,7 +524,7 @@ def test_config_builds_the_problem_and_its_starting_controller(tmp_path):
 
 
 def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
-    cfg = _write(tmp_path, "[problem]\nt_final = 0.5\n[tuner]\niterations = 3\ncheckpoint_every = 1\n")
+    cfg = _write(tmp_path, "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.5\n[tuner]\niterations = 3\ncheckpoint_every = 1\n")
     out = tmp_path / "run"
     assert main(["tune", "--config", cfg, "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
@@ -556,7 +556,7 @@ def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
 
 
 def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
-    cfg = _write(tmp_path, "[problem]\nt_final = 0.3\n[tuner]\niterations = 2\n")
+    cfg = _write(tmp_path, "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.3\n[tuner]\niterations = 2\n")
     out = tmp_path / "robust"
     args = ["tune", "--config", cfg, "--out", str(out), "--quiet", "--robust", "4", "--seed", "3"]
     args += ["--uncertainty", "structural", "--spread", "d31=0.02"]
@@ -593,7 +593,7 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
 
 
 def test_cli_tune_robust_default_risk_is_the_soft_failure_rate(tmp_path, capsys):
-    cfg = _write(tmp_path, "[problem]\nt_final = 0.3\n[tuner]\niterations = 1\n")
+    cfg = _write(tmp_path, "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.3\n[tuner]\niterations = 1\n")
     out = tmp_path / "robust"
     args = ["tune", "--config", cfg, "--out", str(out), "--quiet", "--robust", "2", "--holdout", "2"]
     assert main(args) == 0

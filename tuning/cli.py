@@ -37,20 +37,36 @@ import jaxflex as jf
 from .argtypes import non_negative_int, positive_int
 from .baseline import METHODS, search
 from .config import load_config, problem_from_config, tuner_kwargs
+from .export import write_controller
 from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
 from .report import format_table, plot_history, plot_response, plot_sweep
-from .space import gain_space, get_path
+from .space import gain_space, get_path, smc_gains
+from .structures import REFERENCES, STRUCTURES, is_paper_job, reference_report, structure_space
 from .sweep import leaf_names, parse_name, sweep
 from .tuner import gains_from_dict, summarize, tune
 
-SUMMARY_KEYS = ("gains", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error", "cost")
+SUMMARY_KEYS = (
+    "gains",
+    "parameters",
+    "peak_voltage_V",
+    "settle_time_s",
+    "slew_time_s",
+    "max_tip_m",
+    "max_modal_tip_m",
+    "final_error",
+    "cost",
+)
+
+
+def _keys(summary: dict) -> dict:
+    return {k: summary[k] for k in SUMMARY_KEYS if k in summary}
 
 
 def _summary_header(problem, initial: dict, tuned: dict, iterations: int) -> dict:
     """The summary.json keys every tuning run writes: both gain sets and the problem's settings."""
     return {
-        "initial": {k: initial[k] for k in SUMMARY_KEYS},
-        "tuned": {k: tuned[k] for k in SUMMARY_KEYS},
+        "initial": _keys(initial),
+        "tuned": _keys(tuned),
         "dt": problem.dt,
         "t_final": problem.t_final,
         "switching": problem.switching,
@@ -142,23 +158,35 @@ def _run_tune(args: argparse.Namespace) -> int:
         kwargs["optimizer"] = args.optimizer
     if args.tune_eps:
         kwargs["tune_eps"] = True
-    problem = problem_from_config(cfg)  # its controller starts at the config's initial gains
+    structure = args.controller or cfg["problem"]["controller"]
+    reference = args.reference or cfg["problem"]["reference"]
+    problem = problem_from_config(cfg, structure, reference)
+    paper = is_paper_job(structure, reference)
+    if not paper:
+        for key in ("free_lam", "free_k"):
+            if any(not v for v in kwargs.pop(key)):
+                raise ValueError(f"config: tuner.{key} applies to the paper's decoupled/joint job on a step only")
+        for key in ("lam_bounds", "k_span", "tune_eps"):  # the structure's space sets them (switching rates tuned)
+            kwargs.pop(key, None)
+    kwargs["space"] = None if paper else structure_space(problem, tune_eps=True)
+    job = {"structure": structure, "reference": reference, "paper_job": paper}
     if args.robust is not None:
-        return _run_robust(args, cfg, problem, kwargs, t0)
+        return _run_robust(args, cfg, problem, kwargs, t0, job)
     out = pathlib.Path(args.out)
     if args.resume and not (out / "checkpoint.json").exists():
         raise ValueError(f"--resume: no checkpoint at {out / 'checkpoint.json'}")
     print(
-        f"jaxflex tune: slew {cfg['problem']['slew_deg']:g} deg, horizon {problem.t_final:g} s, dt {problem.dt:g} s, "
-        f"{problem.switching} switching, limits {problem.limits.tolist()} V, {kwargs['optimizer']}, "
-        f"{kwargs['iterations']} iterations"
+        f"jaxflex tune: {structure} controller, {reference} reference, slew {cfg['problem']['slew_deg']:g} deg, "
+        f"horizon {problem.t_final:g} s, dt {problem.dt:g} s, {problem.switching or 'no'} switching, "
+        f"limits {problem.limits.tolist()} V, {kwargs['optimizer']}, {kwargs['iterations']} iterations"
     )
     t_setup = time.perf_counter() - t0
     result = tune(problem, checkpoint_path=out / "checkpoint.json", resume=args.resume, progress=not args.quiet,
                   **kwargs)  # fmt: skip
     t_after = time.perf_counter()
     s = result.summary
-    print(format_table({"paper gains": s["initial"], "tuned": s["tuned"]}, problem.limits))
+    start = "paper gains" if paper else "start"
+    print(format_table({start: s["initial"], "tuned": s["tuned"]}, problem.limits))
     print(
         f"closed-loop simulations: {result.n_simulations} (each with its reverse pass), "
         f"rejected steps: {result.n_rejected}, compilations of the step: {result.compilations}"
@@ -167,30 +195,50 @@ def _run_tune(args: argparse.Namespace) -> int:
         print("warning: the tuned gains do NOT keep every commanded voltage within its limit")
     if s["tuned"]["settle_time_s"] is None:
         print("warning: the tuned slew does not settle within the horizon")
-    plot_response(problem, {"paper gains": result.initial_controller, "tuned": result.controller}, out / "response.png")
+    elif not paper and s["tuned"]["slew_time_s"] is None:
+        print("warning: the tuned slew is not done within the horizon (joint within 1 % and |tip| < 0.1 mm)")
+    columns = {
+        start: (result.initial_controller, result.initial_reference),
+        "tuned": (result.controller, result.reference),
+    }
+    plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
-    tuned = result.gains
-    rates = np.maximum(np.asarray(tuned.lam), np.asarray(tuned.k) / np.asarray(tuned.eps))
     u_limit = problem.limits if problem.saturate else None
+    write_controller(out / "controller.json", problem, result.controller, result.reference)
     jf.io.atomic_write_json(
         out / "history.json",
         {
             **_history_record(result, s),
-            "tuned_max_rate_times_dt": float(np.max(rates) * problem.dt),
+            "tuned_max_rate_times_dt": _max_rate(result.controller) * problem.dt,
             "tuned_max_stable_dt_s": jf.max_stable_dt(problem.model, result.controller, u_limit),
         },
     )
     summary = {
         **_summary_header(problem, s["initial"], s["tuned"], s["iterations"]),
+        **job,
+        "reference_tuned": reference_report(result.reference),
         # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
         "wall_time_s": t_setup + s["wall_time_s"] + (time.perf_counter() - t_after),
     }
     jf.io.atomic_write_json(out / "summary.json", summary)
-    print(f"wrote {out}/summary.json, history.json, response.png, cost_history.png ({summary['wall_time_s']:.1f} s)")
+    print(
+        f"wrote {out}/summary.json, controller.json, history.json, response.png, cost_history.png "
+        f"({summary['wall_time_s']:.1f} s)"
+    )
     return 0
 
 
-def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: dict, t0: float) -> int:
+def _max_rate(controller) -> float:
+    """The fastest λ or k/ε of a SMC controller [1/s] (0 for a law without them)."""
+    gains = smc_gains(controller)
+    if gains is None:
+        return 0.0
+    return float(np.max(np.maximum(np.asarray(gains.lam), np.asarray(gains.k) / np.asarray(gains.eps))))
+
+
+def _run_robust(
+    args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: dict, t0: float, job: dict | None = None
+) -> int:
     """Nominal tuning (as the plain job), then robust tuning from its gains on saturated plants."""
     import jax
 
@@ -222,6 +270,8 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     nominal = tune(nominal_problem, checkpoint_path=out / "checkpoint_nominal.json", progress=not quiet, **kwargs)
     t_rob = time.perf_counter()
     problem = nominal_problem.replace(saturate=True, controller=nominal.controller, reference=nominal.reference)
+    if kwargs.get("space") is not None:
+        kwargs = {**kwargs, "space": structure_space(problem, tune_eps=True)}
     result = tune(problem, plants=plants, risk=risk, cvar_alpha=alpha, chunk_size=chunk,
                   checkpoint_path=out / "checkpoint.json", progress=not quiet, **kwargs)  # fmt: skip
     t_after = time.perf_counter()
@@ -247,9 +297,12 @@ def _run_robust(args: argparse.Namespace, cfg: dict, nominal_problem, kwargs: di
     plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
     jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})
+    write_controller(out / "controller.json", problem, result.controller, result.reference)
     summary = {
         **_summary_header(problem, sn["initial"], s["tuned"], s["iterations"]),
-        "nominal_tuned": {k: sn["tuned"][k] for k in SUMMARY_KEYS},
+        **(job or {}),
+        "reference_tuned": reference_report(result.reference),
+        "nominal_tuned": _keys(sn["tuned"]),
         "robust": {
             "n_train": args.robust,
             "seed": args.seed,
@@ -306,7 +359,11 @@ def _run_sweep(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.baseline != "none" and args.baseline_budget < 1:
         raise ValueError(f"--baseline-budget must be >= 1, got {args.baseline_budget}")
-    problem = problem_from_config(cfg)
+    # The sweep maps the paper's job unless the config names another.
+    given = cfg.get("given", set())
+    structure = cfg["problem"]["controller"] if "problem.controller" in given else "decoupled"
+    reference = cfg["problem"]["reference"] if "problem.reference" in given else "step"
+    problem = problem_from_config(cfg, structure, reference)
     base = problem.controller  # the config's initial gains
     x = _axis(args.x, base)
     y = _axis(args.y, base)
@@ -435,6 +492,14 @@ def register(subparsers) -> None:
     p.add_argument("--config", help="TOML file (see tuning/config.py); default: the 45 deg slew job")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument(
+        "--controller",
+        choices=STRUCTURES,
+        help="controller structure (default: the config's problem.controller, collocated)",
+    )
+    p.add_argument(
+        "--reference", choices=REFERENCES, help="reference (default: the config's problem.reference, quintic)"
+    )
     p.add_argument("--iterations", type=non_negative_int, help="override tuner.iterations")
     p.add_argument("--optimizer", choices=("adam", "lbfgs"), help="override tuner.optimizer")
     p.add_argument("--tune-eps", action="store_true", help="also tune each channel's switching rate k/eps")

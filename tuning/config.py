@@ -26,6 +26,7 @@ PZTs ±200 V, paper gains as the start). Example::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pathlib
 import tomllib
@@ -37,6 +38,17 @@ import jax.numpy as jnp
 import jaxflex as jf
 
 from .problem import EPS_RULES, CostWeights, TuningProblem, default_problem
+from .structures import (
+    DURATION_BOUNDS,
+    MAIN_REFERENCE,
+    MAIN_STRUCTURE,
+    REFERENCES,
+    SLEW_DURATION,
+    STRUCTURES,
+    is_paper_job,
+    slew_problem,
+    slew_weights,
+)
 
 N_MODES = 2
 
@@ -96,6 +108,9 @@ SCHEMA: dict[str, dict[str, tuple[Callable[[str, Any], Any], Any]]] = {
         "eps_rate": (_num(0.0, 1e6, lo_open=True), 1000.0),
         "eps_courant": (_num(0.0, 1.39, lo_open=True), 1.0),
         "n_elements": (_num(4, 400, integer=True), 40),
+        "controller": (_choice(STRUCTURES), MAIN_STRUCTURE),
+        "reference": (_choice(REFERENCES), MAIN_REFERENCE),
+        "duration_s": (_num(DURATION_BOUNDS[0], DURATION_BOUNDS[1]), SLEW_DURATION),
     },
     "limits": {
         "motor_V": (_num(0.0, 1e6, lo_open=True), 10.0),
@@ -103,6 +118,7 @@ SCHEMA: dict[str, dict[str, tuple[Callable[[str, Any], Any], Any]]] = {
     },
     "cost": {
         "w_settle": (_num(0.0, 1e9), 1.0),
+        "w_slew": (_num(0.0, 1e9), 0.0),
         "w_track": (_num(0.0, 1e9), 0.01),
         "w_vibration": (_num(0.0, 1e9), 1.0),
         "w_voltage": (_num(0.0, 1e9), 100.0),
@@ -139,7 +155,7 @@ def validate_config(raw: dict) -> dict:
     """Check a parsed TOML document against ``SCHEMA``; return it with every default filled in."""
     if not isinstance(raw, dict):
         raise ValueError("config must be a TOML table")
-    out: dict[str, dict[str, Any]] = {}
+    out: dict[str, Any] = {}
     for section in raw:
         if section not in SCHEMA:
             raise ValueError(f"config: unknown section [{section}] (known: {', '.join(SCHEMA)})")
@@ -151,6 +167,7 @@ def validate_config(raw: dict) -> dict:
             if key not in keys:
                 raise ValueError(f"config: unknown key {section}.{key} (known in [{section}]: {', '.join(keys)})")
         out[section] = {}
+        out.setdefault("given", set()).update(f"{section}.{key}" for key in given)
         for key, (check, default) in keys.items():
             out[section][key] = check(f"{section}.{key}", given[key]) if key in given else default
     t = out["tuner"]
@@ -189,12 +206,36 @@ def load_config(path: str | pathlib.Path | None) -> dict:
     return validate_config(raw)
 
 
-def problem_from_config(cfg: dict) -> TuningProblem:
-    """The ``TuningProblem`` of a validated config; its controller (``jf.DecoupledSMC``) starts
-    at the config's initial gains (``initial_gains``)."""
+_WEIGHT_KEYS = {
+    "w_settle": "settle",
+    "w_slew": "slew",
+    "w_track": "track",
+    "w_vibration": "vibration",
+    "w_voltage": "voltage",
+    "w_effort": "effort",
+    "w_chatter": "chatter",
+    "settle_width": "settle_width",
+    "voltage_margin": "voltage_margin",
+}
+
+
+def problem_from_config(cfg: dict, structure: str | None = None, reference: str | None = None) -> TuningProblem:
+    """The ``TuningProblem`` of a validated config.
+
+    ``structure`` and ``reference`` override ``problem.controller`` and ``problem.reference``.
+    The paper's job (``decoupled`` or ``joint`` on a ``step``) starts at the config's initial
+    gains (``initial_gains``); every other job is ``tuning.structures.slew_problem`` with its
+    own horizon, step, cost and starting values, of which the config changes only the keys
+    it gives (``[initial]`` belongs to the paper's job and is refused there).
+    """
     p, c, lim = cfg["problem"], cfg["cost"], cfg["limits"]
+    structure = p["controller"] if structure is None else structure
+    reference = p["reference"] if reference is None else reference
+    if not is_paper_job(structure, reference):
+        return _slew_problem_from_config(cfg, structure, reference)
     weights = CostWeights(
         settle=c["w_settle"],
+        slew=c["w_slew"],
         track=c["w_track"],
         vibration=c["w_vibration"],
         voltage=c["w_voltage"],
@@ -208,6 +249,7 @@ def problem_from_config(cfg: dict) -> TuningProblem:
         slew_deg=p["slew_deg"],
         modal_setpoints_m=[x * 1e-3 for x in p["modal_setpoints_mm"]],
         n_elements=p["n_elements"],
+        controller=structure,
         t_final=p["t_final"],
         dt=p["dt"],
         switching=p["switching"],
@@ -222,6 +264,37 @@ def problem_from_config(cfg: dict) -> TuningProblem:
     problem = problem.replace(controller=problem.controller.replace(gains=initial_gains(cfg, problem)))
     problem.validate()
     return problem
+
+
+def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> TuningProblem:
+    p, c, lim = cfg["problem"], cfg["cost"], cfg["limits"]
+    given = cfg.get("given", set())
+    initial = sorted(k for k in given if k.startswith("initial."))
+    if initial:
+        raise ValueError(
+            f"config: {', '.join(initial)} sets the paper job's starting gains; the {structure} controller on a "
+            f"{reference} reference starts from its own (tuning.structures.starting_gains): remove [initial]"
+        )
+    if any(float(v) != 0.0 for v in p["modal_setpoints_mm"]):
+        raise ValueError("config: problem.modal_setpoints_mm must be zero for a slew job (the slew ends at rest)")
+    weights = slew_weights()
+    changes = {name: c[key] for key, name in _WEIGHT_KEYS.items() if f"cost.{key}" in given}
+    if "cost.vib_scale_mm" in given:
+        changes["vib_scale_m"] = c["vib_scale_mm"] * 1e-3
+    weights = dataclasses.replace(weights, **changes)
+    overrides = {k: p[k] for k in ("t_final", "dt", "saturate") if f"problem.{k}" in given}
+    return slew_problem(
+        structure,
+        reference,
+        slew_deg=p["slew_deg"],
+        duration_s=p["duration_s"],
+        switching=p["switching"],
+        n_elements=p["n_elements"],
+        u_limit=tuple([lim["motor_V"], *lim["pzt_V"]]),
+        weights=weights,
+        spec=jf.Spec(settle_tol=c["settle_tol"]),
+        **overrides,
+    )
 
 
 def initial_gains(cfg: dict, problem: TuningProblem) -> jf.SMCGains:

@@ -5,17 +5,21 @@ With e(t) = (y_1(t) - r_1(t)) / slew the joint tracking error relative to the sl
 horizon, u_i the commanded voltages and U_i their limits:
 
     settle    = (1/T) ∫ σ( ln(|e| / tol) / width ) dt          soft settle time / horizon
+    slew      = (1/T) ∫ max_{s >= t} σ( m(s) / width ) dt      soft slew time / horizon
     track     = (1/T) ∫ e² dt
     vibration = (1/T) ∫ Σ_i ((y_i - r_i) / vib_scale)² dt      modal tip contributions
     voltage   = Σ_i h_i²,   h_i = max(0, ln( max_t |u_i| / ((1 - margin) U_i) ))
     effort    = (1/T) ∫ mean_i (u_i / U_i)² dt
     chatter   = mean_i TV(u_i) / (2 U_i)                          full-limit swings
 
-tol is the problem's ``spec.settle_tol``. For robust tuning the per-plant costs are
-aggregated by a risk measure (``aggregate``); the ``"pass"`` risk instead uses each plant's
-pass margin (``jf.Spec.margin``: the largest of ln(max_t |u_i| / U_i), ln(|e(T)| / tol) and
-ln(max_t |y_i| / max_modal_tip), negative when the plant passes), and minimises the soft
-failure rate mean σ(margin / pass_temperature).
+tol is the problem's ``spec.settle_tol``; m = width · logsumexp(ln(|e| / tol), ln(|w| / tip_tol)) / width)
+is a smooth maximum of the joint's and the tip deflection's log-ratios to their bands
+(w = Σ_i φ_i(L) a_i, tip_tol the spec's ``tip_tol_m``), and the running maximum from the end
+makes the integral the last time the slew is not done (for hard indicators exactly).
+For robust tuning the per-plant costs are aggregated by a risk measure (``aggregate``); the
+``"pass"`` risk instead uses each plant's pass margin (``jf.Spec.margin``: the largest of
+ln(max_t |u_i| / U_i), ln(|e(T)| / tol) and ln(max_t |y_i| / max_modal_tip), negative when
+the plant passes), and minimises the soft failure rate mean σ(margin / pass_temperature).
 
 σ is the logistic function. For an exponentially settling error the soft indicator is
 symmetric about the crossing of the band, so its integral equals the settle time (last
@@ -47,6 +51,7 @@ class CostTerms:
     """The dimensionless cost terms of one response (see the module docstring)."""
 
     settle: jax.Array
+    slew: jax.Array
     track: jax.Array
     vibration: jax.Array
     voltage: jax.Array
@@ -112,6 +117,24 @@ def soft_settle_time(t: jax.Array, e_rel: jax.Array, tol: float = 0.01, width: f
     return dt * (jnp.sum(inside) - 0.5 * (inside[0] + inside[-1]))
 
 
+def soft_slew_time(
+    t: jax.Array, e_rel: jax.Array, tip: jax.Array, tol: float = 0.01, tip_tol: float = 1e-4, width: float = 1.0
+) -> jax.Array:
+    """Smooth slew time [s]: the last time the joint (``e_rel``, relative to the move) is
+    outside ``tol`` or the tip deflection ``tip`` [m] outside ``tip_tol``, softly counted.
+
+    The indicator σ(m / width) of the smooth maximum m of the two log-ratios is replaced by
+    its running maximum from the end (``lax.cummax``), so an oscillating tip counts until
+    its last excursion, not only while it is out.
+    """
+    log_e = 0.5 * jnp.log(e_rel**2 + (1e-9 * tol) ** 2) - jnp.log(tol)
+    log_w = 0.5 * jnp.log(tip**2 + (1e-9 * tip_tol) ** 2) - jnp.log(tip_tol)
+    m = width * jnp.logaddexp(log_e / width, log_w / width)
+    outside = jax.lax.cummax(jax.nn.sigmoid(m / width), axis=0, reverse=True)
+    dt = t[1] - t[0]
+    return dt * (jnp.sum(outside) - 0.5 * (outside[0] + outside[-1]))
+
+
 def _time_mean(x: jax.Array) -> jax.Array:
     """(1/T) ∫ x dt by the trapezoid rule over the sample axis (axis 0)."""
     return (jnp.sum(x, axis=0) - 0.5 * (x[0] + x[-1])) / (x.shape[0] - 1)
@@ -145,6 +168,15 @@ def cost_terms(problem: TuningProblem, traj: jf.Trajectory, slew: Any = None) ->
     du = jnp.diff(traj.u, axis=0) / limits[None, :]
     return CostTerms(
         settle=soft_settle_time(traj.t, e_rel, problem.spec.settle_tol, w.settle_width) / problem.t_final,
+        slew=soft_slew_time(
+            traj.t,
+            e_rel,
+            jf.tip_deflection(traj),
+            problem.spec.settle_tol,
+            problem.spec.recorder_tip_tol_m,
+            w.settle_width,
+        )
+        / problem.t_final,
         track=_time_mean(e_rel**2),
         vibration=_time_mean(jnp.sum(modal**2, axis=-1)),
         voltage=voltage_penalty(traj.u, limits, w.voltage_margin),
@@ -187,7 +219,7 @@ def evaluate(
     slew = fixed_slew(problem, reference)
     slew = jf.slew(traj) if slew is None else slew
     terms = cost_terms(problem, traj, slew)
-    metrics = jf.trajectory_metrics(traj, problem.spec.settle_tol)
+    metrics = jf.trajectory_metrics(traj, problem.spec.settle_tol, tip_tol_m=problem.spec.recorder_tip_tol_m)
     spec = problem.resolved_spec
     margin = spec.margin(metrics, slew)
     limits = jnp.asarray(problem.limits, dtype=metrics.peak_voltage_V.dtype)
@@ -288,6 +320,8 @@ def aggregate_plants(per_plant: Evaluation, risk: str = "mean", cvar_alpha: floa
         peak_voltage_V=jnp.max(m.peak_voltage_V, axis=0),
         settle_time_s=jnp.max(m.settle_time_s),
         max_modal_tip_m=jnp.max(m.max_modal_tip_m, axis=0),
+        slew_time_s=jnp.max(m.slew_time_s),
+        max_tip_m=jnp.max(m.max_tip_m),
         final_error_m=jnp.max(jnp.abs(m.final_error_m), axis=0),
         diverged_step=jnp.max(m.diverged_step),
     )

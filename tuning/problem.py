@@ -53,6 +53,8 @@ class CostWeights:
 
     Attributes:
         settle: weight of the soft settle time divided by the horizon (0..1).
+        slew: weight of the soft slew time (joint settled and the tip inside the spec's
+            ``tip_tol_m``) divided by the horizon (0 = off, the paper's job).
         track: weight of the mean squared joint error relative to the slew.
         vibration: weight of the mean squared modal tip contributions relative to ``vib_scale_m``.
         voltage: weight of the voltage-limit penalty (zero while every commanded voltage is
@@ -67,6 +69,7 @@ class CostWeights:
     """
 
     settle: float = 1.0
+    slew: float = 0.0
     track: float = 0.01
     vibration: float = 1.0
     voltage: float = 100.0
@@ -78,7 +81,7 @@ class CostWeights:
     pass_temperature: float = 0.1
 
     def validate(self) -> None:
-        for name in ("settle", "track", "vibration", "voltage", "effort", "chatter"):
+        for name in ("settle", "slew", "track", "vibration", "voltage", "effort", "chatter"):
             _check(f"cost.w_{name}", getattr(self, name), 0.0, 1e12)
         _check("cost.settle_width", self.settle_width, 0.0, 100.0, lo_open=True)
         _check("cost.vib_scale_m", self.vib_scale_m, 0.0, 10.0, lo_open=True)

@@ -32,6 +32,9 @@ def format_table(columns: dict[str, dict], limits: Any) -> str:
             (f"peak {label} [V] (limit {limits[i]:g})", [f"{c['peak_voltage_V'][i]:.4g}" for c in columns.values()])
         )
     rows.append(("settle time [s]", [_fmt_settle(c["settle_time_s"]) for c in columns.values()]))
+    if all("slew_time_s" in c for c in columns.values()):
+        rows.append(("slew time [s] (tip < 0.1 mm)", [_fmt_settle(c["slew_time_s"]) for c in columns.values()]))
+        rows.append(("peak tip [mm]", [f"{c['max_tip_m'] * 1e3:.3g}" for c in columns.values()]))
     n_modes = len(next(iter(columns.values()))["max_modal_tip_m"])
     for i in range(n_modes):
         rows.append((f"peak mode {i + 1} tip [m]", [f"{c['max_modal_tip_m'][i]:.3g}" for c in columns.values()]))
@@ -90,6 +93,49 @@ def plot_response(
                 ax.axhline(sgn * limits[i], color="r", lw=0.8, ls="--")
             ax.set_ylabel(("motor" if i == 0 else f"PZT {i}") + " [V]")
         axes[-1, col].set_xlabel("t [s]")
+    fig.tight_layout()
+    jf.io.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def plot_trajectory(
+    trajectories: dict[str, Any], path: str | pathlib.Path, limits: Any, length: float, *, max_points: int = 4000
+) -> None:
+    """Responses overlaid: joint angle, tip deflection w(L) and every commanded voltage (limits dashed).
+
+    ``trajectories`` maps a label to a ``jf.Trajectory``; the figure is written atomically.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    limits = np.asarray(limits, dtype=float)
+    n_in = limits.shape[0]
+    fig, axes = plt.subplots(2 + n_in, 1, figsize=(8.0, 2.0 * (2 + n_in)), sharex=True, squeeze=False)
+    axes = axes[:, 0]
+    for label, traj in trajectories.items():
+        t = np.asarray(traj.t)
+        every = max(1, t.size // max_points)
+        t = t[::every]
+        y = np.asarray(traj.y)[::every]
+        u = np.asarray(traj.u)[::every]
+        axes[0].plot(t, np.degrees(y[:, 0] / length), label=label)
+        axes[1].plot(t, np.sum(y[:, 1:], axis=1) * 1e3, label=label)
+        for i in range(n_in):
+            axes[2 + i].plot(t, u[:, i], label=label)
+    axes[0].set_ylabel("joint angle [deg]")
+    axes[0].legend(fontsize=7)
+    axes[1].set_ylabel("tip deflection [mm]")
+    for sgn in (1, -1):
+        axes[1].axhline(sgn * 0.1, color="k", lw=0.6, ls=":")
+    for i in range(n_in):
+        ax = axes[2 + i]
+        for sgn in (1, -1):
+            ax.axhline(sgn * limits[i], color="r", lw=0.8, ls="--")
+        ax.set_ylabel(("motor" if i == 0 else f"PZT {i}") + " [V]")
+        ax.set_ylim(-1.3 * limits[i], 1.3 * limits[i])
+    axes[-1].set_xlabel("t [s]")
     fig.tight_layout()
     jf.io.atomic_savefig(fig, path, dpi=110)
     plt.close(fig)

@@ -419,6 +419,8 @@ def gain_space(
     tune_eps: bool = False,
     lam_bounds: tuple[float, float] = (1e-3, math.inf),
     k_span: float = 1e6,
+    rate_limit: Any = None,
+    extra: Sequence[Any] = (),
 ) -> Space:
     """The search space of a SMC controller's gains around ``base``.
 
@@ -435,6 +437,10 @@ def gain_space(
         tune_eps: also optimise the switching rate k/ε per channel.
         lam_bounds: bounds on λ [1/s]; the upper one is capped at ``problem.rate_limit()``.
         k_span: k may move by this factor either way from its base value.
+        rate_limit: largest λ and k/ε [1/s], a scalar or one per channel (default and cap:
+            ``problem.rate_limit()``, half RK4's limit / dt), e.g. tighter for a channel whose
+            loop gain the plant amplifies (``tuning.structures``: the collocated hub).
+        extra: more leaves to search (``Leaf`` entries or paths, e.g. the reference's duration).
 
     Raises:
         ValueError: naming the setting, for masks of the wrong length, bad bounds, or base
@@ -451,9 +457,13 @@ def gain_space(
     gains.validate(n)
     free = [_mask("free_lam", free_lam, n), _mask("free_k", free_k, n)]
     rate_max = problem.rate_limit()
-    lam_lo, lam_hi = float(lam_bounds[0]), min(float(lam_bounds[1]), rate_max)
-    if not (0.0 < lam_lo < lam_hi):
-        raise ValueError(f"tuner.lam_bounds must satisfy 0 < low < high <= {rate_max:.4g} 1/s, got {lam_bounds}")
+    if rate_limit is not None:
+        rate_max = np.minimum(rate_max, np.broadcast_to(np.asarray(rate_limit, dtype=float), (n,)))
+    lam_lo, lam_hi = float(lam_bounds[0]), np.minimum(float(lam_bounds[1]), rate_max)
+    if not (0.0 < lam_lo and np.all(lam_lo < lam_hi)):
+        raise ValueError(
+            f"tuner.lam_bounds must satisfy 0 < low < high <= {np.max(rate_max):.4g} 1/s, got {lam_bounds}"
+        )
     if not (k_span > 1.0 and math.isfinite(k_span)):
         raise ValueError(f"tuner.k_span must be a finite factor > 1, got {k_span!r}")
     lam0 = np.asarray(gains.lam, dtype=float)
@@ -469,7 +479,8 @@ def gain_space(
     if np.any(lam0 > slack) or (switching != "sign" and np.any(rates > slack)):
         raise ValueError(
             f"initial gains are too fast for dt = {problem.dt:g} s: lambda = {lam0.tolist()} and k/eps = "
-            f"{rates.tolist()} 1/s must stay <= {rate_max:.4g} 1/s (half RK4's limit {jf.RK4_STABILITY_LIMIT} / dt)"
+            f"{rates.tolist()} 1/s must stay <= {np.asarray(rate_max).tolist()} 1/s "
+            f"(half RK4's limit {jf.RK4_STABILITY_LIMIT} / dt, or the rate_limit given)"
         )
     k_hi = k0 * k_span
     if fixed and not tune_eps and switching != "sign":
@@ -484,4 +495,5 @@ def gain_space(
         select.append(Leaf("tie.rate", log=True, bounds=(1.0, rate_max)))  # 1 <= k/eps <= rate_max
     elif not fixed:
         tie = EpsFollowsK(problem)
+    select.extend(extra)
     return Space.build(problem.replace(controller=controller), select, tie=tie)

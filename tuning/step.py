@@ -221,6 +221,7 @@ def record(out: StepOutput, space: Space, iteration: int, scale: float, n_simula
         "peak_voltage_V": _floats(m.peak_voltage_V),
         "settle_time_s": _finite_or_none(m.settle_time_s),
         "soft_settle_s": float(ev.soft_settle_s),
+        "slew_time_s": _finite_or_none(m.slew_time_s),
         "max_modal_tip_m": _floats(m.max_modal_tip_m),
         "feasible": bool(ev.feasible),
     }

@@ -118,19 +118,23 @@ def summarize(
     problem's. Returns ``gains`` (lists; for a controller without SMC gains ``parameters``,
     its small leaves by path), ``peak_voltage_V`` [motor, pzt1, ...] (commanded, V),
     ``settle_time_s`` (last time the joint is outside ``spec.settle_tol`` of the slew; None if
-    it never settles), ``max_modal_tip_m``, ``final_error`` (per output, m), ``cost`` and
+    it never settles), ``slew_time_s`` (the joint settled and |tip| inside the spec's tip band
+    from then on; None if not done), ``max_tip_m``, ``max_modal_tip_m``, ``final_error`` (per output, m), ``cost`` and
     ``feasible``.
     """
     controller = as_controller(problem, controller)
     ev: Evaluation = jax.device_get(evaluate(problem, controller, plant, reference))
     m = ev.metrics
     settle = float(m.settle_time_s)
+    slew_t = float(m.slew_time_s)
     gains = smc_gains(controller)
     head = {"gains": gains_dict(gains)} if gains is not None else {"parameters": _parameters(controller)}
     return {
         **head,
         "peak_voltage_V": np.asarray(m.peak_voltage_V, dtype=float).tolist(),
         "settle_time_s": settle if math.isfinite(settle) else None,
+        "slew_time_s": slew_t if math.isfinite(slew_t) else None,
+        "max_tip_m": float(m.max_tip_m),
         "max_modal_tip_m": np.asarray(m.max_modal_tip_m, dtype=float).tolist(),
         "final_error": np.asarray(m.final_error_m, dtype=float).tolist(),
         "cost": float(ev.cost),

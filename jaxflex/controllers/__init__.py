@@ -15,12 +15,17 @@ runs through ``simulate``, ``jit``, ``vmap``, ``grad``, the tuner and Monte Carl
 """
 
 from ._base import Controller as Controller
+from ._collocated import CollocatedSMC as CollocatedSMC
+from ._collocated import PartialSMC as PartialSMC
 from ._decoupled import DecoupledSMC as DecoupledSMC
 from ._decoupling import Decoupling as Decoupling
 from ._decoupling import DecouplingError as DecouplingError
 from ._decoupling import decouple as decouple
 from ._decoupling import relative_degrees as relative_degrees
 from ._joint import JointLinearisedSMC as JointLinearisedSMC
+from ._lqr import LQR as LQR
+from ._riccati import lqr_gain as lqr_gain
+from ._riccati import solve_care as solve_care
 from ._smc import SWITCHING as SWITCHING
 from ._smc import SMCGains as SMCGains
 from ._smc import control_law as control_law
@@ -28,16 +33,21 @@ from ._smc import sliding_surface as sliding_surface
 from ._smc import switch as switch
 
 __all__ = [
+    "LQR",
     "SWITCHING",
+    "CollocatedSMC",
     "Controller",
     "DecoupledSMC",
     "Decoupling",
     "DecouplingError",
     "JointLinearisedSMC",
+    "PartialSMC",
     "SMCGains",
     "control_law",
     "decouple",
+    "lqr_gain",
     "relative_degrees",
     "sliding_surface",
+    "solve_care",
     "switch",
 ]

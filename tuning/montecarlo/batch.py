@@ -44,6 +44,7 @@ class BatchConfig:
     t_final: float
     dt: float
     tol: float
+    tip_tol_m: float
     explode_m: float
     save_every: int
     noisy: bool
@@ -144,10 +145,10 @@ def run_one(cfg: BatchConfig, shared: Shared, item: Items) -> tuple[jf.Metrics, 
         unroll=cfg.unroll,
     )
     if cfg.engine == "stream":
-        metrics = run(record=jf.RunningMetrics(cfg.tol, cfg.explode_m))
+        metrics = run(record=jf.RunningMetrics(cfg.tol, cfg.explode_m, tip_tol_m=cfg.tip_tol_m))
     else:
         traj = run(record=jf.Store(cfg.save_every))
-        metrics = jf.trajectory_metrics(traj, cfg.tol, cfg.explode_m, every=cfg.save_every)
+        metrics = jf.trajectory_metrics(traj, cfg.tol, cfg.explode_m, every=cfg.save_every, tip_tol_m=cfg.tip_tol_m)
     if hasattr(shared.controller, "input_gain_error"):
         gain_error = jnp.asarray(shared.controller.input_gain_error(plant), dtype)
     else:

@@ -38,9 +38,17 @@ def register(subparsers) -> None:
         help="JSON with the gains: a `jaxflex tune` summary.json (its tuned gains), a montecarlo summary.json, "
         "or {lam, k, eps}; default: the paper's gains",
     )
+    p.add_argument(
+        "--controller",
+        type=pathlib.Path,
+        default=None,
+        help="controller.json of `jaxflex tune`: its controller, reference, dt, horizon and limits (not with --gains)",
+    )
     p.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
-    p.add_argument("--t-final", type=float, default=None, help="horizon [s] (default: the tuning problem's, 40 s)")
-    p.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: the tuning problem's, 1 ms)")
+    p.add_argument(
+        "--t-final", type=float, default=None, help="horizon [s] (default: the controller file's, else 40 s)"
+    )
+    p.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: the controller file's, else 1 ms)")
     p.add_argument("--batch-size", type=positive_int, default=1024, help="samples per compiled batch (1024)")
     p.add_argument("--engine", choices=("stream", "simulate"), default="stream", help="integration engine")
     add_uncertainty_args(p)
@@ -174,10 +182,28 @@ def run(args: argparse.Namespace) -> int:
         overrides["t_final"] = args.t_final
     if args.dt is not None:
         overrides["dt"] = args.dt
-    problem = default_problem(**overrides)
-    gains, source = load_gains(args.gains, problem.n_channels)
-    # The paper's controller on the nominal model, with the gains under test.
-    problem = problem.replace(controller=jf.DecoupledSMC.build(problem.model, gains, problem.switching))
+    if args.controller is not None:
+        if args.gains is not None:
+            raise ValueError("give --controller or --gains, not both")
+        from ..export import read_controller
+        from ..problem import TuningProblem
+
+        loaded = read_controller(args.controller)
+        problem = TuningProblem(
+            model=loaded.model,
+            controller=loaded.controller,
+            reference=loaded.reference,
+            t_final=overrides.get("t_final", loaded.t_final),
+            dt=overrides.get("dt", loaded.dt),
+            u_limit=loaded.u_limit_V,
+            saturate=bool(args.saturate) or loaded.saturate,
+        )
+        source = str(args.controller)
+    else:
+        problem = default_problem(**overrides)
+        gains, source = load_gains(args.gains, problem.n_channels)
+        # The paper's controller on the nominal model, with the gains under test.
+        problem = problem.replace(controller=jf.DecoupledSMC.build(problem.model, gains, problem.switching))
     problem.validate()
     uncertainty = uncertainty_from_args(
         args,
@@ -203,6 +229,12 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     summary = dict(result.summary)
+    # Percentiles over every sample: a diverged or unfinished slew counts as infinitely late.
+    slew_all = np.nan_to_num(result.per_sample["slew_time_s"], nan=np.inf)
+    p50, p95 = (float(v) for v in np.percentile(slew_all, [50, 95]))
+    summary.update(
+        slew_time_p50_s=p50 if math.isfinite(p50) else None, slew_time_p95_s=p95 if math.isfinite(p95) else None
+    )
     summary.update(seed=args.seed, gains_source=source, devices=[str(d) for d in jax.devices()[: summary["n_devices"]]])
     out = pathlib.Path(args.out)
     jf.io.atomic_write_json(out / "summary.json", summary)
@@ -418,6 +450,9 @@ def _print_report(summary: dict) -> None:
         f"{summary['wall_time_s']:.1f} s"
     )
     print(f"  pass rate {summary['pass_rate']:.2%} ({summary['n_pass']} of {summary['n_samples']})")
+    p50, p95 = summary.get("slew_time_p50_s"), summary.get("slew_time_p95_s")
+    fmt = lambda v: "not done" if v is None else f"{v:.3f} s"  # noqa: E731
+    print(f"  slew time (joint within 1 %, |tip| < 0.1 mm) over every sample: p50 {fmt(p50)}, p95 {fmt(p95)}")
     volt = ", ".join(f"{k} {v}" for k, v in f["voltage"].items())
     print(
         f"  failures: diverged {f['diverged']}, over the voltage limit ({volt}), not settled {f['not_settled']}, "

@@ -11,7 +11,7 @@ import numpy as np
 import jaxflex as jf
 
 #: Per-sample metric arrays, in the order of ``jf.Metrics``' fields.
-METRIC_KEYS = ("peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error_m")
+METRIC_KEYS = ("peak_voltage_V", "settle_time_s", "max_modal_tip_m", "slew_time_s", "max_tip_m", "final_error_m")
 
 
 @dataclasses.dataclass
@@ -21,7 +21,8 @@ class MonteCarloResult:
     Attributes:
         per_sample: name -> numpy array with the sample axis first: ``peak_voltage_V``
             (n, n_inputs), ``settle_time_s`` (n,; inf: not settled), ``max_modal_tip_m``
-            (n, n_modes), ``final_error_m`` (n, n_outputs), ``diverged`` (n,),
+            (n, n_modes), ``slew_time_s`` (n,; joint settled and tip inside its band; inf:
+            not done), ``max_tip_m`` (n,), ``final_error_m`` (n, n_outputs), ``diverged`` (n,),
             ``diverged_step`` (n,; the RK4 step it diverged at, -1 if not), ``passed`` (n,),
             ``index`` (n,), ``input_gain_error`` (n,; the controller's
             ``input_gain_error(plant)`` on the sample's plant, e.g. max |C A_p B_p G - I| of
@@ -81,6 +82,8 @@ def nominal_report(nominal: dict[str, Any]) -> dict[str, Any]:
         "peak_voltage_V": np.asarray(nominal["peak_voltage_V"], float).tolist(),
         "settle_time_s": float(nominal["settle_time_s"]),
         "max_modal_tip_m": np.asarray(nominal["max_modal_tip_m"], float).tolist(),
+        "slew_time_s": float(nominal["slew_time_s"]),
+        "max_tip_m": float(nominal["max_tip_m"]),
         "final_error_m": np.asarray(nominal["final_error_m"], float).tolist(),
         "diverged": bool(nominal["diverged"]),
         "passed": bool(nominal["passed"]),

@@ -23,6 +23,8 @@ def columns(per_sample: dict[str, np.ndarray], n_modes: int) -> dict[str, np.nda
     outputs = ["joint"] + [f"mode{i + 1}" for i in range(n_modes)]
     cols = {f"peak_voltage_{name}_V": per_sample["peak_voltage_V"][:, j] for j, name in enumerate(inputs)}
     cols["settle_time_s"] = per_sample["settle_time_s"]
+    cols["slew_time_s"] = per_sample["slew_time_s"]
+    cols["max_tip_m"] = per_sample["max_tip_m"]
     cols.update({f"max_modal_tip_mode{i + 1}_m": per_sample["max_modal_tip_m"][:, i] for i in range(n_modes)})
     cols.update(
         {f"abs_final_error_{name}_m": np.abs(per_sample["final_error_m"][:, j]) for j, name in enumerate(outputs)}
@@ -97,14 +99,15 @@ def summarize(
     limits = np.asarray(spec.u_limit_V)
     with np.errstate(invalid="ignore"):
         over = per_sample["peak_voltage_V"] > limits[None, :]
-        settled = np.isfinite(per_sample["settle_time_s"])
+        done = per_sample["settle_time_s"] if spec.tip_tol_m is None else per_sample["slew_time_s"]
+        settled = np.isfinite(done)
         modal_bad = np.any(per_sample["max_modal_tip_m"] > spec.max_modal_tip_m, axis=1)
     settle_max = spec.settle_max(t_final)
     cols = columns(per_sample, n_modes)
     table = {}
     for name, col in cols.items():
         x = col[np.isfinite(col)] if name in PLANT_COLUMNS else col[ok]
-        if name == "settle_time_s":
+        if name in ("settle_time_s", "slew_time_s"):
             x = x[np.isfinite(x)]
         table[name] = stats(x)
     devs = deviation_columns(deviation)
@@ -124,7 +127,7 @@ def summarize(
             "voltage": {f"input{j}": int((ok & over[:, j]).sum()) for j in range(limits.size)},
             "any_voltage": int((ok & np.any(over, axis=1)).sum()),
             "not_settled": int((ok & ~settled).sum()),
-            "settle_time": int((ok & settled & (per_sample["settle_time_s"] > settle_max)).sum()),
+            "settle_time": int((ok & settled & (done > settle_max)).sum()),
             "modal_tip": int((ok & modal_bad).sum()),
         },
         "n_not_settled": int((ok & ~settled).sum()),

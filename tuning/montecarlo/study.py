@@ -162,6 +162,7 @@ def monte_carlo(
         t_final=float(problem.t_final),
         dt=float(problem.dt),
         tol=float(spec.settle_tol),
+        tip_tol_m=spec.recorder_tip_tol_m,
         explode_m=float(explode_m),
         save_every=int(save_every) if engine == "simulate" else 1,
         noisy=noise_std is not None,

@@ -1,0 +1,313 @@
+"""``controller.json``: a tuned controller written so that another simulator or a real-time
+target can re-implement the law, and read back by ``jaxflex simulate`` / ``jaxflex
+montecarlo --controller FILE``.
+
+Every structure's law is written in one form, with x the state in ``state_order`` and v
+the sliding mode command of each channel (``gains``, ``switching``):
+
+    e = C_e x - r(t),  e' = C_r x - r'(t),  s = lam e + e',  v = -lam e' - k sigma(s / eps) + r''(t)
+    u = F x + G v                                        (SMC structures)
+    u = u_ff(t) - K (x - x_ref(t)),  u_ff = [ff . (r_1'', r_1'), 0, ...]   (LQR)
+
+``C_e`` and ``C_r`` pick each channel's output and its rate ([L theta, phi_i(L) a_i] and
+their rates); for the collocated structures they involve the hub angle and rate only.
+``fields`` holds the jaxflex controller's own arrays by name, so that reading the file back
+rebuilds the very controller that was tuned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflex as jf
+
+from .structures import STRUCTURES, build_structure, reference_report
+
+FORMAT = "jaxflex.controller/1"
+
+_TYPES = {
+    jf.DecoupledSMC: "decoupled",
+    jf.JointLinearisedSMC: "joint",
+    jf.CollocatedSMC: "collocated",
+    jf.PartialSMC: "partial",
+    jf.LQR: "lqr",
+}
+
+
+def structure_of(controller: Any) -> str:
+    """The structure name of a controller (``tuning.structures.STRUCTURES``)."""
+    for cls, name in _TYPES.items():
+        if type(controller) is cls:
+            return name
+    raise ValueError(f"controller.json: no export for a controller of type {type(controller).__name__}")
+
+
+def _state_order(n_modes: int) -> list[str]:
+    modes = [f"a_{i + 1}" for i in range(n_modes)]
+    return ["theta", *modes, "theta_dot", *[f"{m}_dot" for m in modes]]
+
+
+def law_matrices(controller: Any, model: jf.Model) -> dict[str, Any]:
+    """The law of ``controller`` as matrices of the module docstring's form (numpy arrays)."""
+    c = jax.device_get(controller)
+    n_x, n_in, n_out = model.n_states, model.n_inputs, model.n_outputs
+    n_q = n_x // 2
+    name = structure_of(controller)
+    if name == "lqr":
+        return {"K": np.asarray(c.K), "feedforward": np.asarray(c.feedforward), "length_m": float(c.length)}
+    if name == "decoupled":
+        fb = np.asarray(c.feedback)
+        return {"C_e": fb[:n_out], "C_r": fb[n_out : 2 * n_out], "F": fb[2 * n_out :], "G": np.asarray(c.G)}
+    if name == "joint":
+        fb = np.asarray(c.feedback)
+        F = np.zeros((n_in, n_x))
+        F[0] = fb[2]
+        G = np.zeros((n_in, 1))
+        G[0, 0] = float(c.motor_gain)
+        return {"C_e": fb[:1], "C_r": fb[1:2], "F": F, "G": G}
+    # collocated, partial: the hub law u_m = (J_r v / L + B_m theta') / k_m.
+    j_r, b_m, k_m, length = (
+        float(np.asarray(getattr(c, f))) for f in ("inertia", "friction", "motor_constant", "length")
+    )
+    n_ch = 1 if name == "collocated" else n_out
+    C_e = np.zeros((n_ch, n_x))
+    C_r = np.zeros((n_ch, n_x))
+    C_e[0, 0] = length
+    C_r[0, n_q] = length
+    F = np.zeros((n_in, n_x))
+    F[0, n_q] = b_m / k_m
+    G = np.zeros((n_in, n_ch))
+    G[0, 0] = j_r / (length * k_m)
+    if name == "partial":
+        modal = np.asarray(c.modal)
+        n_m = n_out - 1
+        C_e[1:], C_r[1:] = modal[:n_m], modal[n_m:]
+        G[1:, 1:] = np.asarray(c.G)
+    return {"C_e": C_e, "C_r": C_r, "F": F, "G": G}
+
+
+def _listify(tree: Any) -> Any:
+    if isinstance(tree, dict):
+        return {k: _listify(v) for k, v in tree.items()}
+    if isinstance(tree, (np.ndarray, jax.Array, np.generic)):
+        a = np.asarray(tree, dtype=float)
+        return a.tolist() if a.ndim else float(a)
+    return tree
+
+
+def _fields(controller: Any) -> dict[str, Any]:
+    """The controller's array leaves by dotted path."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(controller)[0]:
+        key = ".".join(str(getattr(p, "name", getattr(p, "key", p))) for p in path)
+        out[key] = np.asarray(leaf)
+    return out
+
+
+def controller_record(problem: Any, controller: Any = None, reference: Any = None, **extra: Any) -> dict[str, Any]:
+    """The ``controller.json`` document of a controller and reference on ``problem``'s model."""
+    controller = problem.controller if controller is None else controller
+    reference = problem.reference if reference is None else reference
+    model = problem.model
+    name = structure_of(controller)
+    gains = getattr(controller, "gains", None)
+    record = {
+        "format": FORMAT,
+        "structure": name,
+        "state_order": _state_order(model.n_modes),
+        "mode_normalisation": (
+            "a_i are the amplitudes of clamped-free beam modes phi_i normalised so that "
+            "int_0^L phi_i^2 dx = L (|phi_i(L)| = 2); the tip deflection is w(L) = sum_i phi_i(L) a_i [m]"
+        ),
+        "units": {"theta": "rad", "a_i": "m", "u": "V", "outputs": "m (L theta, phi_i(L) a_i)"},
+        "phi_tip": np.asarray(model.phi_tip, float).tolist(),
+        "law": _listify(law_matrices(controller, model)),
+        "gains": None
+        if gains is None
+        else {f: np.asarray(getattr(gains, f), float).tolist() for f in ("lam", "k", "eps")},
+        "switching": getattr(controller, "switching", None),
+        "reference": reference_report(reference),
+        "u_limit_V": problem.limits.tolist(),
+        "dt": float(problem.dt),
+        "t_final": float(problem.t_final),
+        "saturate": bool(problem.saturate),
+        "model": {
+            "preset": "paper",
+            "n_elements": int(model.nodal.shape[0]) // 2 - 1,
+            "n_modes": int(model.n_modes),
+            "omega_rad_s": np.asarray(model.omega, float).tolist(),
+        },
+        "fields": _listify(_fields(controller)),
+        **extra,
+    }
+    return record
+
+
+def write_controller(
+    path: str | pathlib.Path, problem: Any, controller: Any = None, reference: Any = None, **extra
+) -> None:
+    """Write ``controller.json`` atomically."""
+    jf.io.atomic_write_json(path, controller_record(problem, controller, reference, **extra))
+
+
+def _reference_from(report: dict, model: jf.Model) -> jf.Reference:
+    kind = report.get("kind")
+    y = jnp.asarray(report["y_final_m"], dtype=jnp.result_type(model.A))
+    if kind == "step":
+        return jf.Setpoint(y)
+    base = jf.QuinticSlew.create(y, report["duration_s"], start=report.get("y_start_m"), t0=report.get("t0_s", 0.0))
+    if kind == "quintic":
+        return base
+    if kind in ("zv", "zvd"):
+        sh = report["shaper"]
+        return jf.ShapedSlew.create(base, sh["omega_rad_s"], sh["xi"], kind=kind)
+    raise ValueError(f"controller.json: unknown reference kind {kind!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedController:
+    """What ``read_controller`` returns: the controller, its reference, the nominal model and
+    the run settings of the file (``dt``, ``t_final``, ``u_limit_V``, ``saturate``)."""
+
+    controller: Any
+    reference: jf.Reference
+    model: jf.Model
+    structure: str
+    dt: float
+    t_final: float
+    u_limit_V: tuple[float, ...]
+    saturate: bool
+    record: dict
+
+
+def read_controller(path: str | pathlib.Path) -> LoadedController:
+    """Read a ``controller.json`` back into the jaxflex controller it was written from.
+
+    Raises ``ValueError`` naming the file and the problem for a file that is missing, not
+    JSON, of another format, or whose fields do not fit the structure.
+    """
+    path = pathlib.Path(path)
+    try:
+        record = json.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"--controller {path}: cannot read it ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--controller {path}: not JSON ({exc})") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        got = record.get("format") if isinstance(record, dict) else type(record).__name__
+        raise ValueError(f"--controller {path}: expected format {FORMAT!r}, got {got!r}")
+    try:
+        name = record["structure"]
+        if name not in STRUCTURES:
+            raise ValueError(f"structure must be one of {STRUCTURES}, got {name!r}")
+        m = record["model"]
+        model = jf.build_model(jf.LinkParams.paper(), int(m["n_elements"]), int(m["n_modes"]))
+        switching = record.get("switching") or "tanh"
+        template = build_structure(name, model, None, switching, dt=float(record["dt"]))
+        fields = record["fields"]
+        leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+        new = []
+        for p, leaf in leaves:
+            key = ".".join(str(getattr(q, "name", getattr(q, "key", q))) for q in p)
+            value = jnp.asarray(fields[key], dtype=leaf.dtype)
+            if value.shape != leaf.shape:
+                raise ValueError(f"fields.{key} must have shape {leaf.shape}, got {value.shape}")
+            new.append(value)
+        controller = jax.tree_util.tree_unflatten(treedef, new)
+        reference = _reference_from(record["reference"], model)
+        loaded = LoadedController(
+            controller=controller,
+            reference=reference,
+            model=model,
+            structure=name,
+            dt=float(record["dt"]),
+            t_final=float(record["t_final"]),
+            u_limit_V=tuple(float(v) for v in record["u_limit_V"]),
+            saturate=bool(record.get("saturate", False)),
+            record=record,
+        )
+    except KeyError as exc:
+        raise ValueError(f"--controller {path}: missing key {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--controller {path}: {exc}") from None
+    controller.validate(model)
+    reference.validate(model.n_outputs)
+    return loaded
+
+
+def simulate_loaded(loaded: LoadedController, *, plant: jf.Model | None = None) -> jf.Trajectory:
+    """The response of a read-back controller at its own dt, horizon and limits."""
+    limits = jnp.asarray(loaded.u_limit_V, dtype=jnp.result_type(loaded.model.A))
+    return jf.simulate(
+        loaded.model if plant is None else plant,
+        loaded.controller,
+        loaded.reference,
+        t_final=loaded.t_final,
+        dt=loaded.dt,
+        u_limit=limits if loaded.saturate else None,
+    )
+
+
+def _run_simulate(args: Any) -> int:
+    from .report import plot_trajectory
+
+    loaded = read_controller(args.controller)
+    out = pathlib.Path(args.out)
+    if args.t_final is not None:
+        ratio = args.t_final / loaded.dt
+        if not (args.t_final > 0 and abs(ratio - round(ratio)) <= 1e-9 * ratio):
+            raise ValueError(f"--t-final must be > 0 and a multiple of dt = {loaded.dt:g} s, got {args.t_final!r}")
+        loaded = dataclasses.replace(loaded, t_final=float(args.t_final))
+    print(
+        f"jaxflex simulate: {loaded.structure} controller from {args.controller}, {loaded.record['reference']['kind']} "
+        f"reference, horizon {loaded.t_final:g} s, dt {loaded.dt:g} s"
+    )
+    traj = simulate_loaded(loaded)
+    spec = jf.Spec().resolved(np.asarray(loaded.u_limit_V), loaded.t_final)
+    m = jax.device_get(jf.trajectory_metrics(traj, spec.settle_tol, tip_tol_m=spec.recorder_tip_tol_m))
+    slew_t = float(m.slew_time_s)
+    summary = {
+        "controller": str(args.controller),
+        "structure": loaded.structure,
+        "dt": loaded.dt,
+        "t_final": loaded.t_final,
+        "u_limit_V": list(loaded.u_limit_V),
+        "slew_time_s": slew_t if np.isfinite(slew_t) else None,
+        "peak_voltage_V": np.asarray(m.peak_voltage_V, float).tolist(),
+        "max_tip_m": float(m.max_tip_m),
+        "final_error_m": np.asarray(m.final_error_m, float).tolist(),
+        "within_limits": bool(np.all(np.asarray(m.peak_voltage_V) <= np.asarray(loaded.u_limit_V))),
+        "passed": bool(spec.passed(m, loaded.t_final)),
+        "spec": spec.to_dict(),
+    }
+    t = np.asarray(traj.t)
+    cols = {"t_s": t, "theta_rad": np.asarray(traj.x[:, 0]), "tip_m": np.asarray(jf.tip_deflection(traj))}
+    for i in range(traj.u.shape[1]):
+        cols["u_motor_V" if i == 0 else f"u_pzt{i}_V"] = np.asarray(traj.u[:, i])
+    with jf.io.atomic_open(out / "trajectory.npz", "wb") as fh:
+        np.savez(fh, t=t, x=np.asarray(traj.x), y=np.asarray(traj.y), r=np.asarray(traj.r), u=np.asarray(traj.u))
+    plot_trajectory({loaded.structure: traj}, out / "response.png", loaded.u_limit_V, float(loaded.model.length))
+    jf.io.atomic_write_json(out / "summary.json", summary)
+    done = "not done" if summary["slew_time_s"] is None else f"{summary['slew_time_s']:.3f} s"
+    print(
+        f"slew time {done}, peak |u| {np.round(summary['peak_voltage_V'], 2).tolist()} V, "
+        f"peak |tip| {summary['max_tip_m'] * 1e3:.3g} mm, {'passes' if summary['passed'] else 'FAILS'} the spec"
+    )
+    print(f"wrote {out}/summary.json, trajectory.npz, response.png")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add the ``simulate`` subcommand."""
+    p = subparsers.add_parser("simulate", help="re-run a controller.json (from jaxflex tune) and plot its response")
+    p.add_argument("--controller", required=True, help="controller.json written by jaxflex tune or compare")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--t-final", type=float, help="horizon [s] (default: the file's)")
+    p.set_defaults(func=_run_simulate)

@@ -1,0 +1,255 @@
+"""Controller structures and slew references the tuner knows by name, with their starting
+values, their search spaces and the jobs built from them.
+
+A *structure* is a ``jf.Controller`` type with a way to build it from the nominal model and
+starting values that give a stable, feasible loop:
+
+* ``decoupled``: the paper's full Falb–Wolovich decoupling (``jf.DecoupledSMC``);
+* ``joint``: the paper's joint-only input-output linearisation (``jf.JointLinearisedSMC``);
+* ``collocated``: rigid-body computed torque on the hub angle and rate (``jf.CollocatedSMC``);
+* ``partial``: the collocated joint plus PZT damping channels (``jf.PartialSMC``);
+* ``lqr``: LQR state feedback about the reference (``jf.LQR``), Q and R tuned in log space.
+
+A *reference* kind is one of ``jf.references.REFERENCE_KINDS``: ``step`` (the paper's
+set-point), ``quintic`` (a minimum-jerk rest-to-rest slew of duration T), ``zv`` and ``zvd``
+(that slew shaped on the first mode's nominal ω₁ and ξ₁). The slew's duration T is searched
+with the gains.
+
+``slew_problem(structure, reference)`` is the job of a structure: the paper's 40 s horizon
+for a step, a slew-sized horizon and the slew-time cost otherwise. ``structure_space`` is
+its search space. README, "Choosing a controller", compares them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflex as jf
+
+from .problem import CostWeights, TuningProblem, default_problem
+from .space import Leaf, Space, gain_space
+
+STRUCTURES = ("decoupled", "joint", "collocated", "partial", "lqr")
+REFERENCES = jf.references.REFERENCE_KINDS
+
+#: The main job: the structure and reference of ``jaxflex tune`` with no option (README,
+#: "Choosing a controller": the best pass rate under the default limits and uncertainty).
+MAIN_STRUCTURE = "collocated"
+MAIN_REFERENCE = "quintic"
+
+#: Slew jobs: horizon [s], RK4 step [s] and the slew's starting duration [s].
+SLEW_T_FINAL = 1.5
+SLEW_DT = 5e-4
+SLEW_DURATION = 0.8
+#: Bounds of the slew duration the tuner searches [s].
+DURATION_BOUNDS = (0.2, 1.2)
+
+
+def hub_inertia_ratio(model: jf.Model) -> float:
+    """J_r / J_hub: the rigid inertia over the hub's inertia with the modes free, M_00 - M_0a M_aa^-1 M_a0.
+
+    A law on the hub angle alone sees its velocity gain amplified by this ratio at high
+    frequency (the beam decouples from the hub): about 119 for the default preset.
+    """
+    m = np.asarray(model.M, dtype=float)
+    j_hub = m[0, 0] - m[0, 1:] @ np.linalg.solve(m[1:, 1:], m[1:, 0])
+    return float(m[0, 0] / j_hub)
+
+
+def hub_rate_limit(problem: TuningProblem) -> float:
+    """Largest λ and k/ε [1/s] of a collocated joint channel: each at most a quarter of RK4's
+    limit / dt divided by ``hub_inertia_ratio`` (their sum sets the loop's fast pole)."""
+    return 0.25 * jf.RK4_STABILITY_LIMIT / problem.dt / hub_inertia_ratio(problem.model)
+
+
+def is_paper_job(structure: str, reference: str) -> bool:
+    """The paper's job: its decoupled or joint-only SMC on a set-point (40 s horizon, settle-time cost)."""
+    check_names(structure, reference)
+    return reference == "step" and structure in ("decoupled", "joint")
+
+
+def check_names(structure: str, reference: str) -> None:
+    if structure not in STRUCTURES:
+        raise ValueError(f"controller must be one of {STRUCTURES}, got {structure!r}")
+    if reference not in REFERENCES:
+        raise ValueError(f"reference must be one of {REFERENCES}, got {reference!r}")
+
+
+def starting_gains(structure: str, model: jf.Model, dt: float) -> jf.SMCGains | None:
+    """Starting SMC gains of a structure (None for ``lqr``): stable and within the limits."""
+    n = model.n_outputs
+    if structure in ("decoupled", "joint"):
+        return None  # the paper's gains (default_problem)
+    if structure == "lqr":
+        return None
+    hub = 0.25 * jf.RK4_STABILITY_LIMIT / dt / hub_inertia_ratio(model)
+    lam = rate = min(5.0, 0.5 * hub)
+    if structure == "collocated":
+        return jf.SMCGains.create(lam, 5.0, 5.0 / rate)
+    k = np.r_[5.0, np.full(n - 1, 1e-3)]
+    return jf.SMCGains.create(np.r_[lam, np.full(n - 1, 20.0)], k, k / np.r_[rate, np.full(n - 1, 100.0)])
+
+
+def build_structure(
+    structure: str, model: jf.Model, gains: Any = None, switching: str = "tanh", *, dt: float = SLEW_DT
+):
+    """The controller of ``structure`` on ``model`` (``gains``: its SMC gains, default ``starting_gains``)."""
+    if structure == "decoupled":
+        return jf.DecoupledSMC.build(model, gains, switching)
+    if structure == "joint":
+        return jf.JointLinearisedSMC.build(model, gains, switching)
+    gains = starting_gains(structure, model, dt) if gains is None else gains
+    if structure == "collocated":
+        return jf.CollocatedSMC.build(model, gains, switching)
+    if structure == "partial":
+        return jf.PartialSMC.build(model, gains, switching)
+    if structure == "lqr":
+        return jf.LQR.build(model)
+    raise ValueError(f"controller must be one of {STRUCTURES}, got {structure!r}")
+
+
+def build_reference(kind: str, model: jf.Model, y_final: Any, duration: float = SLEW_DURATION) -> jf.Reference:
+    """The reference ``kind`` to ``y_final`` [m]; shapers on the model's ω₁ and ξ₁."""
+    if kind == "step":
+        return jf.Setpoint(jnp.asarray(y_final))
+    omega1 = model.omega[0]
+    m11, h11 = model.M[1, 1], model.H[1, 1]
+    xi1 = h11 / (2.0 * m11 * omega1)  # the first mode's damping ratio (Rayleigh-free, modal H)
+    return jf.references.slew_reference(kind, jnp.asarray(y_final), duration, omega1, xi1)
+
+
+def slew_weights() -> CostWeights:
+    """The cost of a slew job: the soft slew time, the voltage limits with a 10 % reserve."""
+    return CostWeights(settle=0.0, slew=1.0, track=0.01, vibration=0.0, voltage=100.0, voltage_margin=0.1)
+
+
+def slew_problem(
+    structure: str = MAIN_STRUCTURE,
+    reference: str = MAIN_REFERENCE,
+    *,
+    slew_deg: float = 45.0,
+    duration_s: float = SLEW_DURATION,
+    switching: str = "tanh",
+    gains: Any = None,
+    params: jf.LinkParams | None = None,
+    n_elements: int = 40,
+    **overrides: Any,
+) -> TuningProblem:
+    """The tuning job of ``structure`` tracking a ``reference`` slew of ``slew_deg``.
+
+    A step (``reference="step"``) is the paper's job (``default_problem``: 40 s horizon, the
+    settle-time cost). A slew gets a horizon of ``SLEW_T_FINAL`` s at dt = ``SLEW_DT`` s,
+    the slew-time cost (``slew_weights``: the joint within 1 % and |tip| < 0.1 mm) and a
+    slew of ``duration_s`` to start from. ``overrides`` are ``TuningProblem`` fields.
+    """
+    check_names(structure, reference)
+    if reference == "step":
+        controller = structure if structure in ("decoupled", "joint") else None
+        problem = default_problem(
+            slew_deg=slew_deg,
+            params=params,
+            n_elements=n_elements,
+            controller=controller or "decoupled",
+            gains=gains,
+            switching=switching,
+            **overrides,
+        )
+        if controller is None:
+            ctrl = build_structure(structure, problem.model, gains, switching, dt=problem.dt)
+            problem = problem.replace(controller=ctrl)
+            problem.validate()
+        return problem
+    if not (math.isfinite(duration_s) and DURATION_BOUNDS[0] <= duration_s <= DURATION_BOUNDS[1]):
+        raise ValueError(
+            f"duration_s must lie in [{DURATION_BOUNDS[0]:g}, {DURATION_BOUNDS[1]:g}] s, got {duration_s!r}"
+        )
+    settings = {"t_final": SLEW_T_FINAL, "dt": SLEW_DT, "weights": slew_weights(), **overrides}
+    base = default_problem(slew_deg=slew_deg, params=params, n_elements=n_elements, switching=switching, **settings)
+    model = base.model
+    ref = build_reference(reference, model, base.reference.y, duration_s)
+    controller = build_structure(structure, model, gains, switching, dt=base.dt)
+    problem = base.replace(controller=controller, reference=ref)
+    problem.validate()
+    return problem
+
+
+@dataclasses.dataclass(frozen=True)
+class LQRGain:
+    """Tie of an ``jf.LQR``: its gain K recomputed from the searched ``log_q`` and ``log_r``."""
+
+    def __call__(self, controller: Any, reference: Any) -> tuple[Any, Any]:
+        return controller.with_weights(), reference
+
+
+def duration_leaves(reference: Any) -> list[Leaf]:
+    """The slew-duration leaf of a reference (none for a set-point)."""
+    if isinstance(reference, jf.references.QuinticSlew):
+        return [Leaf("reference.duration", log=True, bounds=DURATION_BOUNDS, label="T")]
+    if isinstance(reference, jf.references.ShapedSlew) and isinstance(reference.base, jf.references.QuinticSlew):
+        return [Leaf("reference.base.duration", log=True, bounds=DURATION_BOUNDS, label="T")]
+    return []
+
+
+def structure_space(
+    problem: TuningProblem, *, tune_eps: bool = True, tune_duration: bool = True, **kwargs: Any
+) -> Space:
+    """The search space of ``problem``'s controller and reference.
+
+    SMC structures: ``gain_space`` (λ, k and, with ``tune_eps``, k/ε of every channel; a
+    collocated joint's λ and k/ε bounded by ``hub_rate_limit``); ``jf.LQR``: log Q and
+    log R (±10 e-folds around the start, K recomputed by the ``LQRGain`` tie); plus the
+    slew's duration T when ``tune_duration``. ``kwargs`` go to ``gain_space``.
+    """
+    extra = duration_leaves(problem.reference) if tune_duration else []
+    ctrl = problem.controller
+    if isinstance(ctrl, jf.LQR):
+        lq, lr = np.asarray(ctrl.log_q, float), np.asarray(ctrl.log_r, float)
+        select = [
+            Leaf("controller.log_q", log=False, bounds=(lq - 10.0, lq + 10.0), label="log_q"),
+            Leaf("controller.log_r", log=False, bounds=(lr - 10.0, lr + 10.0), label="log_r"),
+            *extra,
+        ]
+        return Space.build(problem, select, tie=LQRGain())
+    if isinstance(ctrl, (jf.CollocatedSMC, jf.PartialSMC)):
+        n = int(np.shape(ctrl.gains.lam)[-1])
+        limit = np.full(n, problem.rate_limit())
+        limit[0] = hub_rate_limit(problem)
+        kwargs.setdefault("rate_limit", limit)
+    return gain_space(problem, tune_eps=tune_eps, extra=extra, **kwargs)
+
+
+def reference_report(reference: Any) -> dict[str, Any]:
+    """JSON-ready description of a reference (kind, final outputs, duration, shaper)."""
+    ref = jax.device_get(reference)
+    if isinstance(ref, jf.Setpoint):
+        return {"kind": "step", "y_final_m": np.asarray(ref.y, float).tolist()}
+    if isinstance(ref, jf.references.QuinticSlew):
+        return {
+            "kind": "quintic",
+            "y_start_m": np.asarray(ref.start, float).tolist(),
+            "y_final_m": np.asarray(ref.stop, float).tolist(),
+            "duration_s": float(ref.duration),
+            "t0_s": float(ref.t0),
+        }
+    if isinstance(ref, jf.references.ShapedSlew):
+        out = reference_report(ref.base)
+        amplitudes, times = ref.impulses()
+        out.update(
+            kind=ref.kind,
+            base=out["kind"],
+            shaper={
+                "omega_rad_s": float(ref.omega),
+                "xi": float(ref.xi),
+                "amplitudes": np.asarray(amplitudes, float).tolist(),
+                "times_s": np.asarray(times, float).tolist(),
+            },
+        )
+        out["kind"] = ref.kind
+        return out
+    raise ValueError(f"no report for a reference of type {type(ref).__name__}")
