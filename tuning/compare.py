@@ -1,5 +1,290 @@
-"""placeholder"""
+"""``jaxflex compare``: every controller structure on every reference, tuned by the same
+gradients and checked by the same Monte Carlo, side by side.
+
+Each row is a structure × reference (``tuning.structures``), tuned nominally from its
+starting values (the paper's job, ``decoupled`` or ``joint`` on a ``step``, on its own 40 s
+horizon; every other row on the slew horizon), then simulated on ``--samples`` held-out
+plants of the ``--uncertainty`` distribution (the same plants for every row). The best
+``--robust-best`` rows by pass rate are then robust-tuned on ``--robust`` training plants
+(saturated, the soft failure rate) and checked on the same held-out plants.
+
+Writes to ``--out``: ``comparison.json`` (every row: nominal slew time, peak voltages, peak
+tip deflection, pass rate, p50/p95 slew time over every held-out plant, failures),
+``comparison.csv``, ``responses.png`` (the nominal responses overlaid: angle, tip
+deflection, the voltages with their limits), and ``rows/<name>/controller.json`` per row.
+``comparison.json`` is rewritten after each row, and ``--resume`` skips the rows it holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import pathlib
+import time
+from typing import Any
+
+import numpy as np
+
+from .argtypes import non_negative_int, positive_int
+from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
+from .structures import REFERENCES, SLEW_T_FINAL, STRUCTURES, is_paper_job, slew_problem, structure_space
+
+#: The rows of a full comparison: every structure on every reference.
+ROWS = tuple((s, r) for s in STRUCTURES for r in REFERENCES)
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def _row_problem(structure: str, reference: str, t_final: float | None):
+    overrides = {} if t_final is None or is_paper_job(structure, reference) else {"t_final": t_final}
+    return slew_problem(structure, reference, **overrides)
+
+
+def _tune_row(problem, structure: str, reference: str, iterations: int, **kwargs):
+    from .tuner import tune
+
+    space = None if is_paper_job(structure, reference) else structure_space(problem, tune_eps=True)
+    return tune(problem, space, iterations=iterations, progress=False, **kwargs)
+
+
+def _mc_row(problem, controller, reference, samples) -> dict[str, Any]:
+    from .montecarlo import monte_carlo
+
+    p = problem.replace(controller=controller, reference=reference)
+    res = monte_carlo(
+        controller, samples, p, progress=False, batch_size=min(1024, int(np.shape(samples.tip_deflection)[0]) + 1)
+    )
+    slew = np.nan_to_num(res.per_sample["slew_time_s"], nan=np.inf)
+    p50, p95 = np.percentile(slew, [50, 95])
+    f = res.summary["failures"]
+    return {
+        "pass_rate": res.pass_rate,
+        "n_pass": res.summary["n_pass"],
+        "slew_time_p50_s": _finite(p50),
+        "slew_time_p95_s": _finite(p95),
+        "diverged": f["diverged"],
+        "over_voltage": f["any_voltage"],
+        "not_done": f["not_settled"],
+        "peak_voltage_p95_V": [
+            res.summary["stats"][k]["p95"] for k in res.summary["stats"] if k.startswith("peak_voltage_")
+        ],
+    }
+
+
+def _nominal(summary: dict) -> dict[str, Any]:
+    return {
+        "slew_time_s": summary.get("slew_time_s"),
+        "peak_voltage_V": summary["peak_voltage_V"],
+        "max_tip_m": summary.get("max_tip_m"),
+        "within_limits": summary["feasible"],
+    }
+
+
+def format_rows(rows: list[dict], limits: Any) -> str:
+    """The comparison table as text."""
+    head = ["row", "slew [s]", "motor [V]", "PZT [V]", "tip [mm]", "pass", "p50 [s]", "p95 [s]"]
+    lines = []
+    for r in rows:
+        n = r["nominal"]
+        mc = r["montecarlo"]
+        t = "not done" if n["slew_time_s"] is None else f"{n['slew_time_s']:.3f}"
+
+        def pct(v):
+            return "not done" if v is None else f"{v:.3f}"
+
+        lines.append([
+            r["name"], t, f"{n['peak_voltage_V'][0]:.3g}", f"{max(n['peak_voltage_V'][1:], default=0.0):.3g}",
+            f"{n['max_tip_m'] * 1e3:.3g}", f"{mc['pass_rate']:.1%}", pct(mc["slew_time_p50_s"]),
+            pct(mc["slew_time_p95_s"]),
+        ])  # fmt: skip
+    widths = [max(len(head[j]), *(len(line[j]) for line in lines)) for j in range(len(head))]
+    out = ["  ".join(h.ljust(w) if j == 0 else h.rjust(w) for j, (h, w) in enumerate(zip(head, widths)))]
+    for line in lines:
+        out.append("  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(line, widths))))
+    return "\n".join(out)
+
+
+def _write_csv(rows: list[dict], path: pathlib.Path) -> None:
+    import jaxflex as jf
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["row", "structure", "reference", "robust", "slew_time_s", "peak_motor_V", "peak_pzt_V", "max_tip_m",
+                "pass_rate", "slew_time_p50_s", "slew_time_p95_s", "diverged", "over_voltage", "not_done"])  # fmt: skip
+    for r in rows:
+        n, mc = r["nominal"], r["montecarlo"]
+        w.writerow([r["name"], r["structure"], r["reference"], int(r["robust"]), n["slew_time_s"],
+                    n["peak_voltage_V"][0], max(n["peak_voltage_V"][1:], default=0.0), n["max_tip_m"],
+                    mc["pass_rate"], mc["slew_time_p50_s"], mc["slew_time_p95_s"], mc["diverged"],
+                    mc["over_voltage"], mc["not_done"]])  # fmt: skip
+    jf.io.atomic_write_text(path, buf.getvalue())
+
+
+def _parse_rows(text: str | None) -> list[tuple[str, str]]:
+    if text is None:
+        return list(ROWS)
+    rows = []
+    for item in text.split(","):
+        parts = item.strip().split(":")
+        if len(parts) != 2:
+            raise ValueError(f"--rows expects STRUCTURE:REFERENCE[,...] (e.g. collocated:quintic), got {item!r}")
+        s, r = parts
+        if s not in STRUCTURES:
+            raise ValueError(f"--rows: controller must be one of {STRUCTURES}, got {s!r}")
+        if r not in REFERENCES:
+            raise ValueError(f"--rows: reference must be one of {REFERENCES}, got {r!r}")
+        rows.append((s, r))
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+
+    import jaxflex as jf
+
+    from .export import write_controller
+    from .montecarlo import build_plants
+    from .report import plot_trajectory
+    from .sampling import sample
+    from .structures import reference_report
+
+    t0 = time.perf_counter()
+    rows_wanted = _parse_rows(args.rows)
+    if args.t_final is not None and not (0 < args.t_final <= 100):
+        raise ValueError(f"--t-final must lie in (0, 100] s, got {args.t_final!r}")
+    if args.robust_best > 0 and args.robust < 1:
+        raise ValueError(f"--robust must be >= 1 with --robust-best {args.robust_best}, got {args.robust}")
+    uncertainty = uncertainty_from_args(args)
+    out = pathlib.Path(args.out)
+    done: dict[str, dict] = {}
+    if args.resume:
+        try:
+            previous = json.loads((out / "comparison.json").read_text())
+            done = {r["name"]: r for r in previous["rows"]}
+        except (OSError, json.JSONDecodeError, KeyError) as exc:
+            raise ValueError(f"--resume: cannot read {out / 'comparison.json'} ({exc})") from None
+    holdout = sample(jax.random.key(args.holdout_seed), args.samples, uncertainty)
+    n_steps_total = len(rows_wanted) + args.robust_best
+    bar = jf.io.Progress(n_steps_total, "compare", stream=None if not args.quiet else io.StringIO())
+    rows: list[dict] = []
+    tuned: dict[str, tuple[Any, Any, Any]] = {}
+
+    def save() -> None:
+        doc = {
+            "rows": rows,
+            "samples": args.samples,
+            "holdout_seed": args.holdout_seed,
+            "uncertainty": {"preset": args.uncertainty or "default", **uncertainty.to_dict()},
+            "iterations": args.iterations,
+            "spec": jf.Spec().to_dict(),
+            "wall_time_s": time.perf_counter() - t0,
+        }
+        jf.io.atomic_write_json(out / "comparison.json", doc)
+
+    for structure, reference in rows_wanted:
+        name = f"{structure}:{reference}"
+        problem = _row_problem(structure, reference, args.t_final)
+        if name in done:
+            rows.append(done[name])
+            bar.update(1, f"{name} (from the previous run)")
+            continue
+        t_row = time.perf_counter()
+        result = _tune_row(problem, structure, reference, args.iterations)
+        mc = _mc_row(problem, result.controller, result.reference, holdout)
+        row = {
+            "name": name,
+            "structure": structure,
+            "reference": reference,
+            "robust": False,
+            "t_final": problem.t_final,
+            "dt": problem.dt,
+            "nominal": _nominal(result.summary["tuned"]),
+            "montecarlo": mc,
+            "reference_tuned": reference_report(result.reference),
+            "wall_time_s": time.perf_counter() - t_row,
+        }
+        rows.append(row)
+        tuned[name] = (problem, result.controller, result.reference)
+        write_controller(out / "rows" / name.replace(":", "-") / "controller.json", problem, result.controller,
+                         result.reference)  # fmt: skip
+        save()
+        bar.update(1, f"{name}: pass {mc['pass_rate']:.1%}")
+
+    ranked = sorted(
+        (r for r in rows if not r["robust"]),
+        key=lambda r: (-r["montecarlo"]["pass_rate"], r["montecarlo"]["slew_time_p95_s"] or math.inf),
+    )
+    for r in ranked[: args.robust_best]:
+        name = r["name"] + ":robust"
+        if name in done:
+            rows.append(done[name])
+            bar.update(1, f"{name} (from the previous run)")
+            continue
+        if r["name"] not in tuned:  # a resumed row: tune it again to start from it
+            problem = _row_problem(r["structure"], r["reference"], args.t_final)
+            res = _tune_row(problem, r["structure"], r["reference"], args.iterations)
+            tuned[r["name"]] = (problem, res.controller, res.reference)
+        problem, ctrl, ref = tuned[r["name"]]
+        t_row = time.perf_counter()
+        train = sample(jax.random.key(args.seed), args.robust, uncertainty)
+        plants = build_plants(train.params, int(problem.model.nodal.shape[0]) // 2 - 1, problem.model.n_modes)
+        rp = problem.replace(saturate=True, controller=ctrl, reference=ref)
+        res = _tune_row(rp, r["structure"], r["reference"], args.robust_iterations, plants=plants, risk="pass")
+        mc = _mc_row(rp, res.controller, res.reference, holdout)
+        rows.append({
+            **r, "name": name, "robust": True, "nominal": _nominal(res.summary["tuned"]), "montecarlo": mc,
+            "reference_tuned": reference_report(res.reference), "wall_time_s": time.perf_counter() - t_row,
+            "n_train": args.robust,
+        })  # fmt: skip
+        write_controller(out / "rows" / name.replace(":", "-") / "controller.json", rp, res.controller, res.reference)
+        save()
+        bar.update(1, f"{name}: pass {mc['pass_rate']:.1%}")
+    bar.close()
+
+    limits = _row_problem(*rows_wanted[0], args.t_final).limits
+    print(format_rows(rows, limits))
+    # The responses overlaid: the best reference of every structure (by pass rate), on 2 slew horizons.
+    best: dict[str, dict] = {}
+    for r in ranked:
+        best.setdefault(r["structure"], r)
+    trajs = {}
+    for r in best.values():
+        if r["name"] not in tuned:
+            continue
+        problem, ctrl, ref = tuned[r["name"]]
+        t_show = round(2 * SLEW_T_FINAL / problem.dt) * problem.dt
+        trajs[r["name"]] = jf.simulate(problem.model, ctrl, ref, t_final=t_show, dt=problem.dt)
+    if trajs:
+        first = next(iter(tuned.values()))[0]
+        plot_trajectory(trajs, out / "responses.png", limits, float(np.asarray(first.model.length)))
+    _write_csv(rows, out / "comparison.csv")
+    save()
+    print(f"wrote {out}/comparison.json, comparison.csv, responses.png, rows/*/controller.json "
+          f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    return 0
 
 
 def register(subparsers) -> None:
-    pass
+    """Add the ``compare`` subcommand."""
+    p = subparsers.add_parser(
+        "compare", help="tune every controller structure on every reference; Monte Carlo pass rates side by side"
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--rows", help="STRUCTURE:REFERENCE[,...] (default: every structure on every reference)")
+    p.add_argument("--iterations", type=non_negative_int, default=150, help="nominal tuning iterations per row (150)")
+    p.add_argument("--samples", type=positive_int, default=1024, help="held-out Monte Carlo plants per row (1024)")
+    p.add_argument("--holdout-seed", type=int, default=1, help="PRNG seed of the held-out plants (default 1)")
+    p.add_argument("--robust-best", type=non_negative_int, default=2, help="robust-tune the best N rows (default 2)")
+    p.add_argument("--robust", type=positive_int, default=8, help="training plants of robust tuning (default 8)")
+    p.add_argument("--robust-iterations", type=non_negative_int, default=30, help="robust tuning iterations (30)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the training plants (default 0)")
+    p.add_argument("--t-final", type=float, help=f"horizon of the slew rows [s] (default {SLEW_T_FINAL:g})")
+    p.add_argument("--resume", action="store_true", help="keep the rows of OUT/comparison.json, run the rest")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_uncertainty_args(p)
+    p.set_defaults(func=run)

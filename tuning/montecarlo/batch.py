@@ -44,7 +44,6 @@ class BatchConfig:
     t_final: float
     dt: float
     tol: float
-    tip_tol_m: float
     explode_m: float
     save_every: int
     noisy: bool
@@ -54,6 +53,7 @@ class BatchConfig:
     n_elements: int
     n_modes: int
     cross: bool
+    tip_tol_m: float = 1e-4  # the tip band of the slew time [m]
 
 
 @jax.tree_util.register_dataclass
