@@ -2,9 +2,10 @@
 
 The data flow, one module per stage: parameters (``LinkParams``) -> beam FEM and modal
 model (``build_model``) -> state-feedback decoupling (``decouple``) -> controller
-(``jaxflex.controllers``: ``DecoupledSMC``, ``JointLinearisedSMC``, or your own
-``Controller``) -> reference (``jaxflex.references``: ``Setpoint``, or your own
-``Reference``) -> RK4 closed loop (``simulate``) -> ``Trajectory`` or ``Metrics``.
+(``jaxflex.controllers``: ``DecoupledSMC``, ``JointLinearisedSMC``, ``CollocatedSMC``,
+``PartialSMC``, ``LQR``, or your own ``Controller``) -> reference (``jaxflex.references``:
+``Setpoint``, ``QuinticSlew``, ``ShapedSlew``, or your own ``Reference``) -> RK4 closed loop
+(``simulate``) -> ``Trajectory`` or ``Metrics``.
 
 Float64 is enabled on import (``jax_enable_x64``), because the decoupling gains span
 about 15 orders of magnitude (README, Model notes 13). Set ``JAXFLEX_ENABLE_X64=0``

@@ -264,8 +264,16 @@ def _fake_output(controller, theta, cost, ok, feasible=True):
     z = jnp.zeros(())
     ev = Evaluation(
         cost=jnp.asarray(cost),
-        terms=CostTerms(z, z, z, z, z, z),
-        metrics=jf.Metrics(jnp.ones(3), jnp.asarray(1.0), jnp.zeros(2), jnp.zeros(3), jnp.asarray(-1, jnp.int32)),
+        terms=CostTerms(z, z, z, z, z, z, z),
+        metrics=jf.Metrics(
+            peak_voltage_V=jnp.ones(3),
+            settle_time_s=jnp.asarray(1.0),
+            max_modal_tip_m=jnp.zeros(2),
+            slew_time_s=jnp.asarray(1.0),
+            max_tip_m=jnp.asarray(0.0),
+            final_error_m=jnp.zeros(3),
+            diverged_step=jnp.asarray(-1, jnp.int32),
+        ),
         pass_margin=z,
         soft_fail=z,
         soft_settle_s=z,
@@ -484,6 +492,10 @@ def test_bad_settings_name_the_parameter(problem):
         tuning.CostWeights(pass_temperature=0.0).validate()
 
 
+#: The [problem] head of a config of the paper's job (the main job is a collocated slew).
+PAPER_JOB = "[problem]\ncontroller = 'decoupled'\nreference = 'step'\n"
+
+
 def _write(tmp_path, text):
     path = tmp_path / "job.toml"
     path.write_text(text)
@@ -515,7 +527,7 @@ def test_config_errors_exit_2_naming_the_key(tmp_path, capsys, text, needle):
 def test_config_builds_the_problem_and_its_starting_controller(tmp_path):
     from tuning.config import load_config, problem_from_config
 
-    text = "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.5\neps_rule = 'fixed'\n[cost]\nsettle_tol = 0.02\n"
+    text = PAPER_JOB + "t_final = 0.5\neps_rule = 'fixed'\n[cost]\nsettle_tol = 0.02\n"
     text += "[initial]\nlam = [1.0, 2.0, 3.0]\nk = [0.5, 0.1, 0.01]\neps = [1e-3, 1e-4, 1e-5]\n"
     problem = problem_from_config(load_config(_write(tmp_path, text)))
     assert problem.spec.settle_tol == 0.02 and problem.t_final == 0.5
@@ -524,16 +536,18 @@ def test_config_builds_the_problem_and_its_starting_controller(tmp_path):
 
 
 def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
-    cfg = _write(tmp_path, "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.5\n[tuner]\niterations = 3\ncheckpoint_every = 1\n")
+    cfg = _write(tmp_path, PAPER_JOB + "t_final = 0.5\n[tuner]\niterations = 3\ncheckpoint_every = 1\n")
     out = tmp_path / "run"
     assert main(["tune", "--config", cfg, "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "paper gains" in text and "tuned" in text and "peak PZT 2" in text and "compilations of the step: 1" in text
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary) == {"initial", "tuned", "dt", "t_final", "switching", "u_limit_V", "iterations", "wall_time_s"}
+    assert set(summary) == {"initial", "tuned", "dt", "t_final", "switching", "u_limit_V", "iterations", "wall_time_s",
+                            "structure", "reference", "paper_job", "reference_tuned"}  # fmt: skip
+    assert (summary["structure"], summary["reference"], summary["paper_job"]) == ("decoupled", "step", True)
     for key in ("initial", "tuned"):
-        assert set(summary[key]) == {"gains", "peak_voltage_V", "settle_time_s", "max_modal_tip_m", "final_error",
-                                     "cost"}  # fmt: skip
+        assert set(summary[key]) == {"gains", "peak_voltage_V", "settle_time_s", "slew_time_s", "max_tip_m",
+                                     "max_modal_tip_m", "final_error", "cost"}  # fmt: skip
         assert set(summary[key]["gains"]) == {"lam", "k", "eps"}
         assert len(summary[key]["peak_voltage_V"]) == 3
     assert summary["u_limit_V"] == [10.0, 200.0, 200.0] and summary["switching"] == "tanh"
@@ -545,9 +559,9 @@ def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
     assert keys <= set(history)
     assert history["parameters"][0] == "log_lam_theta" and history["compilations"] == 1
     assert set(history["history"][0]) == {"iteration", "cost", "terms", "peak_voltage_V", "settle_time_s",
-                                          "soft_settle_s", "max_modal_tip_m", "feasible", "gains", "step_scale",
-                                          "simulations"}  # fmt: skip
-    for name in ("history.json", "response.png", "cost_history.png", "checkpoint.json"):
+                                          "soft_settle_s", "slew_time_s", "max_modal_tip_m", "feasible", "gains",
+                                          "step_scale", "simulations"}  # fmt: skip
+    for name in ("history.json", "response.png", "cost_history.png", "checkpoint.json", "controller.json"):
         assert (out / name).stat().st_size > 0
     assert main(["tune", "--config", cfg, "--out", str(out), "--quiet", "--resume", "--iterations", "5"]) == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -556,7 +570,7 @@ def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
 
 
 def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
-    cfg = _write(tmp_path, "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.3\n[tuner]\niterations = 2\n")
+    cfg = _write(tmp_path, PAPER_JOB + "t_final = 0.3\n[tuner]\niterations = 2\n")
     out = tmp_path / "robust"
     args = ["tune", "--config", cfg, "--out", str(out), "--quiet", "--robust", "4", "--seed", "3"]
     args += ["--uncertainty", "structural", "--spread", "d31=0.02"]
@@ -593,7 +607,7 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
 
 
 def test_cli_tune_robust_default_risk_is_the_soft_failure_rate(tmp_path, capsys):
-    cfg = _write(tmp_path, "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.3\n[tuner]\niterations = 1\n")
+    cfg = _write(tmp_path, PAPER_JOB + "t_final = 0.3\n[tuner]\niterations = 1\n")
     out = tmp_path / "robust"
     args = ["tune", "--config", cfg, "--out", str(out), "--quiet", "--robust", "2", "--holdout", "2"]
     assert main(args) == 0

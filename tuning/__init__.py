@@ -6,6 +6,8 @@ Built only on jaxflex's public API (``import jaxflex as jf``). The pass criteria
 
 from jaxflex import Spec as Spec
 
+from . import export as export
+from . import structures as structures
 from .cost import CostTerms as CostTerms
 from .cost import Evaluation as Evaluation
 from .cost import aggregate as aggregate
@@ -35,6 +37,8 @@ from .space import Space as Space
 from .space import gain_space as gain_space
 from .step import Stepper as Stepper
 from .step import TunerState as TunerState
+from .structures import slew_problem as slew_problem
+from .structures import structure_space as structure_space
 from .sweep import SweepResult as SweepResult
 from .sweep import sweep as sweep
 from .tuner import TuneResult as TuneResult

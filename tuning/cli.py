@@ -246,8 +246,11 @@ def _run_robust(
     from .sampling import sample
 
     out = pathlib.Path(args.out)
-    # The held-out comparison is by pass rate, so the default risk is its soft version.
-    risk = args.risk or "pass"
+    # The paper's job is judged by pass rate, so its default risk is the soft failure rate; a slew
+    # job's cost already holds the slew time and the limits, and its default risk is their CVaR
+    # (the soft failure rate would trade the slew time for margin).
+    paper = job is None or job.get("paper_job", True)
+    risk = args.risk or ("pass" if paper else "cvar")
     alpha = 0.9 if args.cvar_alpha is None else args.cvar_alpha
     chunk = args.chunk_size or 8
     n_holdout = 256 if args.holdout is None else args.holdout
@@ -325,7 +328,8 @@ def _run_robust(
         "wall_time_s": time.perf_counter() - t0,
     }
     jf.io.atomic_write_json(out / "summary.json", summary)
-    print(f"wrote {out}/summary.json, history.json, response.png, cost_history.png ({summary['wall_time_s']:.1f} s)")
+    print(f"wrote {out}/summary.json, controller.json, history.json, response.png, cost_history.png "
+          f"({summary['wall_time_s']:.1f} s)")  # fmt: skip
     return 0
 
 
@@ -515,7 +519,8 @@ def register(subparsers) -> None:
     r.add_argument(
         "--risk",
         choices=("mean", "cvar", "pass"),
-        help="risk over the training plants: pass (the soft failure rate, default), mean or cvar",
+        help="risk over the training plants: pass (the soft failure rate; default of the paper's job), mean or cvar "
+        "(default of a slew job)",
     )
     r.add_argument("--cvar-alpha", type=float, help="CVaR level in [0, 1) with --risk cvar (default 0.9)")
     r.add_argument("--holdout", type=positive_int, help="held-out plants for the comparison (default 256)")

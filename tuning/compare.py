@@ -6,7 +6,8 @@ starting values (the paper's job, ``decoupled`` or ``joint`` on a ``step``, on i
 horizon; every other row on the slew horizon), then simulated on ``--samples`` held-out
 plants of the ``--uncertainty`` distribution (the same plants for every row). The best
 ``--robust-best`` rows by pass rate are then robust-tuned on ``--robust`` training plants
-(saturated, the soft failure rate) and checked on the same held-out plants.
+(saturated; the soft failure rate for the paper's job, the CVaR of the cost for a slew) and
+checked on the same held-out plants.
 
 Writes to ``--out``: ``comparison.json`` (every row: nominal slew time, peak voltages, peak
 tip deflection, pass rate, p50/p95 slew time over every held-out plant, failures),
@@ -60,7 +61,8 @@ def _mc_row(problem, controller, reference, samples) -> dict[str, Any]:
         controller, samples, p, progress=False, batch_size=min(1024, int(np.shape(samples.tip_deflection)[0]) + 1)
     )
     slew = np.nan_to_num(res.per_sample["slew_time_s"], nan=np.inf)
-    p50, p95 = np.percentile(slew, [50, 95])
+    with np.errstate(invalid="ignore"):  # inf - inf between two unfinished samples
+        p50, p95 = np.percentile(slew, [50, 95])
     f = res.summary["failures"]
     return {
         "pass_rate": res.pass_rate,
@@ -234,7 +236,8 @@ def run(args: argparse.Namespace) -> int:
         train = sample(jax.random.key(args.seed), args.robust, uncertainty)
         plants = build_plants(train.params, int(problem.model.nodal.shape[0]) // 2 - 1, problem.model.n_modes)
         rp = problem.replace(saturate=True, controller=ctrl, reference=ref)
-        res = _tune_row(rp, r["structure"], r["reference"], args.robust_iterations, plants=plants, risk="pass")
+        risk = "pass" if is_paper_job(r["structure"], r["reference"]) else "cvar"  # as jaxflex tune --robust
+        res = _tune_row(rp, r["structure"], r["reference"], args.robust_iterations, plants=plants, risk=risk)
         mc = _mc_row(rp, res.controller, res.reference, holdout)
         rows.append({
             **r, "name": name, "robust": True, "nominal": _nominal(res.summary["tuned"]), "montecarlo": mc,

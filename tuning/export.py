@@ -139,10 +139,11 @@ def controller_record(problem: Any, controller: Any = None, reference: Any = Non
         "t_final": float(problem.t_final),
         "saturate": bool(problem.saturate),
         "model": {
-            "preset": "paper",
             "n_elements": int(model.nodal.shape[0]) // 2 - 1,
             "n_modes": int(model.n_modes),
             "omega_rad_s": np.asarray(model.omega, float).tolist(),
+            # The nominal model itself (jf.Model's arrays), so that reading the file back needs no parameters.
+            "arrays": {f.name: np.asarray(getattr(model, f.name), float).tolist() for f in dataclasses.fields(model)},
         },
         "fields": _listify(_fields(controller)),
         **extra,
@@ -207,8 +208,12 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
         name = record["structure"]
         if name not in STRUCTURES:
             raise ValueError(f"structure must be one of {STRUCTURES}, got {name!r}")
-        m = record["model"]
-        model = jf.build_model(jf.LinkParams.paper(), int(m["n_elements"]), int(m["n_modes"]))
+        arrays = record["model"]["arrays"]
+        names = [f.name for f in dataclasses.fields(jf.Model)]
+        missing = [n for n in names if n not in arrays]
+        if missing:
+            raise ValueError(f"model.arrays lacks {', '.join(missing)}")
+        model = jf.Model(**{n: jnp.asarray(arrays[n], dtype=jnp.result_type(float)) for n in names})
         switching = record.get("switching") or "tanh"
         template = build_structure(name, model, None, switching, dt=float(record["dt"]))
         fields = record["fields"]

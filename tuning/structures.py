@@ -55,7 +55,7 @@ def hub_inertia_ratio(model: jf.Model) -> float:
     """J_r / J_hub: the rigid inertia over the hub's inertia with the modes free, M_00 - M_0a M_aa^-1 M_a0.
 
     A law on the hub angle alone sees its velocity gain amplified by this ratio at high
-    frequency (the beam decouples from the hub): about 119 for the default preset.
+    frequency (the beam decouples from the hub): 114.5 for the default preset (40 elements).
     """
     m = np.asarray(model.M, dtype=float)
     j_hub = m[0, 0] - m[0, 1:] @ np.linalg.solve(m[1:, 1:], m[1:, 0])

@@ -200,7 +200,11 @@ def _check_settings(
 def _progress_text(rec: dict) -> str:
     v, st = rec["peak_voltage_V"], rec["settle_time_s"]
     volts = ", ".join(f"{x:.3g}" for x in v)
-    return f"cost {rec['cost']:.4g}  V [{volts}]  settle {'-' if st is None else f'{st:.2f}'} s"
+    text = f"cost {rec['cost']:.4g}  V [{volts}]  settle {'-' if st is None else f'{st:.2f}'} s"
+    if rec.get("terms", {}).get("slew", 0.0) and "slew_time_s" in rec:  # a slew job: its slew time too
+        sl = rec["slew_time_s"]
+        text += f"  slew {'-' if sl is None else f'{sl:.3f}'} s"
+    return text
 
 
 def _run(

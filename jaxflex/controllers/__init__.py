@@ -2,6 +2,12 @@
 pieces they are built from: the Falb–Wolovich decoupling (``decouple``, paper §3) and the
 first-order sliding mode law (``SMCGains``, ``control_law``, paper §4).
 
+The structures: ``DecoupledSMC`` (the paper's full decoupling), ``JointLinearisedSMC`` (the
+paper's joint-only linearisation), ``CollocatedSMC`` (rigid-body computed torque on the hub
+angle and rate), ``PartialSMC`` (the collocated joint plus PZT damping channels) and ``LQR``
+(state feedback about the reference from a Riccati equation JAX differentiates,
+``solve_care``).
+
 A controller is built from the nominal model and holds everything it needs (gains,
 feedback matrices; flags such as the switching function as static fields). ``u`` is the
 commanded voltage per input [V] ([u_m, u_p^1, ...]); ``aux`` is what the law exposes,

@@ -1,5 +1,5 @@
 """Collocated joint control: rigid-body computed torque from the hub angle and rate alone,
-and its extension with PZT damping channels (README, Model notes 13).
+and its extension with PZT damping channels (README, Model notes 14).
 
 ``CollocatedSMC`` (PZTs at 0 V):
 
@@ -90,12 +90,14 @@ class CollocatedSMC(Controller):
 
     @classmethod
     def build(cls, model: Model, gains: SMCGains | None = None, switching: str = "tanh") -> CollocatedSMC:
-        """The collocated controller of ``model``; ``gains`` of one channel
-        (default λ = 10 1/s, k = 10 m/s², ε = k/1000); gains of several channels are cut to the joint's."""
+        """The collocated controller of ``model``; ``gains`` of one channel, cut to the joint's
+        if longer (default λ = 5 1/s, k = 5 m/s², ε = 1 m/s: λ and k/ε of 5 1/s, slow enough for
+        RK4 at dt = 1 ms, since the hub's light inertia amplifies the loop gain ~115×, README,
+        Model notes 14)."""
         if switching not in SWITCHING:
             raise ValueError(f"switching must be one of {SWITCHING}, got {switching!r}")
         dtype = _dtype(model)
-        gains = _gains(gains, SMCGains.create(10.0, 10.0, 0.01, dtype=dtype), 1, dtype)
+        gains = _gains(gains, SMCGains.create(5.0, 5.0, 1.0, dtype=dtype), 1, dtype)
         j_r, b_m, k_m = _rigid(model)
         return cls(gains, j_r, b_m, k_m, jnp.asarray(model.length, dtype), model.n_inputs, switching)
 
@@ -167,14 +169,16 @@ class PartialSMC(Controller):
     @classmethod
     def build(cls, model: Model, gains: SMCGains | None = None, switching: str = "tanh") -> PartialSMC:
         """The partial controller of ``model``; ``gains`` of every channel [joint, mode 1, ...]
-        (default: joint λ = 10 1/s, k = 10 m/s²; modes λ = 50 1/s, k = 0.01 m/s²; ε = k/1000)."""
+        (default: the joint as ``CollocatedSMC.build``'s, λ = k/ε = 5 1/s; the modes λ = 20 1/s,
+        k = 1e-3 m/s², k/ε = 100 1/s)."""
         if switching not in SWITCHING:
             raise ValueError(f"switching must be one of {SWITCHING}, got {switching!r}")
         n = model.n_outputs
         dtype = _dtype(model)
         if gains is None:
-            k = np.r_[10.0, np.full(n - 1, 0.01)]
-            gains = SMCGains.create(np.r_[10.0, np.full(n - 1, 50.0)], k, k / 1000.0, dtype=dtype)
+            k = np.r_[5.0, np.full(n - 1, 1e-3)]
+            rate = np.r_[5.0, np.full(n - 1, 100.0)]
+            gains = SMCGains.create(np.r_[5.0, np.full(n - 1, 20.0)], k, k / rate, dtype=dtype)
         gains = jax.tree_util.tree_map(lambda g: jnp.broadcast_to(jnp.asarray(g, dtype=dtype), (n,)), gains)
         c_p = model.C[1:]
         d_pp = (c_p @ model.A @ model.B)[:, 1:]

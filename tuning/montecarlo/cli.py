@@ -231,7 +231,8 @@ def run(args: argparse.Namespace) -> int:
     summary = dict(result.summary)
     # Percentiles over every sample: a diverged or unfinished slew counts as infinitely late.
     slew_all = np.nan_to_num(result.per_sample["slew_time_s"], nan=np.inf)
-    p50, p95 = (float(v) for v in np.percentile(slew_all, [50, 95]))
+    with np.errstate(invalid="ignore"):  # inf - inf between two unfinished samples
+        p50, p95 = (float(v) for v in np.percentile(slew_all, [50, 95]))
     summary.update(
         slew_time_p50_s=p50 if math.isfinite(p50) else None, slew_time_p95_s=p95 if math.isfinite(p95) else None
     )
