@@ -12,8 +12,9 @@ pass/fail count).
 The joint error is measured against the reference, e(t) = y_1(t) - r_1(t), and the
 settling band is ``tol`` times the slew |r_1(T) - y_1(0)| (the joint move asked for).
 The tip deflection is w(L, t) = sum_i phi_i(L) a_i(t), the sum of the modal outputs; the
-slew is done once the joint is inside its band and |w(L)| <= ``tip_tol_m`` (0.1 mm by
-default) from then on, and the slew time is the last time either condition fails.
+slew is done once the joint is inside the band about its final target r_1(T) (not the
+moving reference: a slew is done when the link has arrived) and |w(L)| <= ``tip_tol_m``
+(0.1 mm by default) from then on; the slew time is the last time either condition fails.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ class Metrics:
             ``inf``: still outside at the horizon).
         max_modal_tip_m: max_t |phi_i(L) a_i(t)|, the peak modal contributions to the tip
             [m], shape (n_modes,).
-        slew_time_s: last time [s] the joint is outside the settling band or the tip
+        slew_time_s: last time [s] the joint is outside the settling band about its final
+            target r_1(T) or the tip
             deflection |w(L)| = |sum_i phi_i(L) a_i| exceeds the tip band (0: never; ``inf``:
             the slew is not done at the horizon).
         max_tip_m: max_t |w(L, t)|, the peak tip deflection [m].
@@ -114,8 +116,9 @@ def _last_time(t: jax.Array, outside: jax.Array) -> jax.Array:
 
 
 def slew_time(traj: Trajectory, tol: float = 0.01, tip_tol_m: float = 1e-4) -> jax.Array:
-    """Slew time [s]: last time the joint is outside ``tol`` of the slew or |w(L)| > ``tip_tol_m``."""
-    outside = jnp.abs(traj.y[:, 0] - traj.r[:, 0]) > tol * jnp.abs(slew(traj))
+    """Slew time [s]: last time the joint is outside ``tol`` of the slew about its final target
+    r_1(T), or |w(L)| > ``tip_tol_m``."""
+    outside = jnp.abs(traj.y[:, 0] - traj.r[-1, 0]) > tol * jnp.abs(slew(traj))
     outside |= jnp.abs(tip_deflection(traj)) > tip_tol_m
     return _last_time(traj.t, outside)
 

@@ -94,9 +94,10 @@ class RunningMetrics(Recorder):
     every: None = None
     tip_tol_m: float = 1e-4
 
-    def _band(self, loop: Any) -> jax.Array:
+    def _band(self, loop: Any) -> tuple[jax.Array, jax.Array]:
+        """(band, r_1(T)): the joint's settling band [m] and its final target [m]."""
         r_final = loop.reference(loop.n_steps * loop.dt)[0][0]
-        return self.tol * jnp.abs(r_final - loop.plant_C[0] @ loop.x0)
+        return self.tol * jnp.abs(r_final - loop.plant_C[0] @ loop.x0), r_final
 
     def init(self, loop: Any) -> Any:
         dtype = loop.x0.dtype
@@ -107,7 +108,7 @@ class RunningMetrics(Recorder):
         return (y0, peaks, (zero - 1, zero - 1), zero - 1, self._band(loop))
 
     def _measure(self, loop, carry, i, y, u):
-        _, (peak_u, peak_modal, peak_tip), (last_out, last_slew), _, band = carry
+        _, (peak_u, peak_modal, peak_tip), (last_out, last_slew), _, (band, r_final) = carry
         tip = jnp.sum(y[1:])
         peaks = (
             jnp.maximum(peak_u, jnp.abs(u)),
@@ -115,9 +116,9 @@ class RunningMetrics(Recorder):
             jnp.maximum(peak_tip, jnp.abs(tip)),
         )
         r = loop.reference(i * loop.dt)[0]
-        joint_out = jnp.abs(y[0] - r[0]) > band
-        last_out = jnp.where(joint_out, i, last_out)
-        last_slew = jnp.where(joint_out | (jnp.abs(tip) > self.tip_tol_m), i, last_slew)
+        last_out = jnp.where(jnp.abs(y[0] - r[0]) > band, i, last_out)  # tracking: against r_1(t)
+        not_there = jnp.abs(y[0] - r_final) > band  # the slew: against its final target r_1(T)
+        last_slew = jnp.where(not_there | (jnp.abs(tip) > self.tip_tol_m), i, last_slew)
         return peaks, (last_out, last_slew)
 
     def update(self, loop: Any, carry: Any, i: jax.Array, x: jax.Array, x_new: jax.Array, u: jax.Array) -> Any:

@@ -234,10 +234,16 @@ def test_slew_time_counts_the_tip_until_its_last_excursion():
     assert float(m.max_tip_m) == pytest.approx(1.5e-4)
     np.testing.assert_allclose(np.asarray(m.max_modal_tip_m), [2e-4, 2e-4])
 
-    # Never outside: 0. Outside at the last sample: inf.
+    # A slew is done when the link has arrived: a joint that tracks a moving reference exactly
+    # is done when it reaches the final target (0.9 s here), while its tracking settle time is 0.
     moving = np.zeros((11, 3))
     moving[:, 0] = np.linspace(0.0, 1.0, 11)
-    assert float(jf.slew_time(_traj(t, moving, moving))) == 0.0
+    assert float(jf.slew_time(_traj(t, moving, moving))) == pytest.approx(0.9)
+    assert float(jf.joint_settle_time(_traj(t, moving, moving))) == 0.0
+    # Never outside: 0. Outside at the last sample: inf.
+    at_rest = np.zeros((11, 3))
+    at_rest[:, 0] = 1.0
+    assert float(jf.slew_time(_traj(t, at_rest, r))) == 0.0
     y_end = y.copy()
     y_end[-1, 1] = 3e-4
     assert float(jf.slew_time(_traj(t, y_end, r))) == math.inf
@@ -258,11 +264,14 @@ def test_running_metrics_match_the_stored_trajectory(sim):
     assert float(stored.max_tip_m) == pytest.approx(np.max(np.abs(tip)), rel=1e-12)
     assert float(stored.max_tip_m) > 1e-4  # the slew excites the tip beyond its band ...
     assert slew_traj >= float(stored.settle_time_s)  # ... so the slew ends no earlier than the joint settles
-    # The tip band is what makes the difference: with a 1 m band the slew time is the settle time.
+    # With a 1 m tip band only the joint's arrival counts: the last time it is outside 1 % of its
+    # final target (the moving reference is tracked closely: the tracking settle time is 0).
     wide = jf.trajectory_metrics(traj, tip_tol_m=1.0)
-    assert float(wide.slew_time_s) == float(stored.settle_time_s)
+    arrived = np.abs(np.asarray(traj.y[:, 0] - traj.r[-1, 0])) <= 0.01 * abs(float(jf.slew(traj)))
+    assert float(wide.slew_time_s) == pytest.approx(float(np.asarray(traj.t)[np.flatnonzero(~arrived)[-1]]))
+    assert float(wide.slew_time_s) > float(stored.settle_time_s)
     # The band is measured on the sum of the modes: the last sample above it is the slew time.
-    joint_in = np.abs(np.asarray(traj.y[:, 0] - traj.r[:, 0])) <= 0.01 * abs(float(jf.slew(traj)))
+    joint_in = arrived
     outside = ~joint_in | (np.abs(tip) > 1e-4)
     assert slew_traj == pytest.approx(float(np.asarray(traj.t)[np.flatnonzero(outside)[-1]]))
 

@@ -12,8 +12,9 @@ horizon, u_i the commanded voltages and U_i their limits:
     effort    = (1/T) ∫ mean_i (u_i / U_i)² dt
     chatter   = mean_i TV(u_i) / (2 U_i)                          full-limit swings
 
-tol is the problem's ``spec.settle_tol``; m = width · logsumexp(ln(|e| / tol), ln(|w| / tip_tol)) / width)
-is a smooth maximum of the joint's and the tip deflection's log-ratios to their bands
+tol is the problem's ``spec.settle_tol``; m = width · logaddexp(ln(|e_T| / tol) / width, ln(|w| / tip_tol) / width)
+is a smooth maximum of the log-ratios to their bands of the joint's distance to its final
+target, e_T = (y_1 - r_1(T)) / slew, and of the tip deflection
 (w = Σ_i φ_i(L) a_i, tip_tol the spec's ``tip_tol_m``), and the running maximum from the end
 makes the integral the last time the slew is not done (for hard indicators exactly).
 For robust tuning the per-plant costs are aggregated by a risk measure (``aggregate``); the
@@ -120,8 +121,9 @@ def soft_settle_time(t: jax.Array, e_rel: jax.Array, tol: float = 0.01, width: f
 def soft_slew_time(
     t: jax.Array, e_rel: jax.Array, tip: jax.Array, tol: float = 0.01, tip_tol: float = 1e-4, width: float = 1.0
 ) -> jax.Array:
-    """Smooth slew time [s]: the last time the joint (``e_rel``, relative to the move) is
-    outside ``tol`` or the tip deflection ``tip`` [m] outside ``tip_tol``, softly counted.
+    """Smooth slew time [s]: the last time the joint (``e_rel``: its distance to the final
+    target, relative to the move) is outside ``tol`` or the tip deflection ``tip`` [m]
+    outside ``tip_tol``, softly counted.
 
     The indicator σ(m / width) of the smooth maximum m of the two log-ratios is replaced by
     its running maximum from the end (``lax.cummax``), so an oscillating tip counts until
@@ -170,7 +172,7 @@ def cost_terms(problem: TuningProblem, traj: jf.Trajectory, slew: Any = None) ->
         settle=soft_settle_time(traj.t, e_rel, problem.spec.settle_tol, w.settle_width) / problem.t_final,
         slew=soft_slew_time(
             traj.t,
-            e_rel,
+            (traj.y[:, 0] - traj.r[-1, 0]) / slew,  # the joint against its final target
             jf.tip_deflection(traj),
             problem.spec.settle_tol,
             problem.spec.recorder_tip_tol_m,
