@@ -58,7 +58,13 @@ def register(subparsers) -> None:
         "--noise-std", type=float, nargs="+", default=None, help="sensor noise std per state (one value or one each)"
     )
     p.add_argument("--max-modal-tip-mm", type=float, default=5.0, help="spec: peak modal tip contribution [mm]")
-    p.add_argument("--settle-time", type=float, default=None, help="spec: latest settle time [s] (default: horizon)")
+    p.add_argument("--settle-time", type=float, default=None, help="spec: latest slew time [s] (default: horizon)")
+    p.add_argument(
+        "--tip-tol-mm",
+        type=float,
+        default=0.1,
+        help="spec: the tip band of the slew time [mm] (default 0.1; 0 judges the joint alone, its settle time)",
+    )
     p.add_argument("--saturate", action="store_true", help="clip the applied voltages at the limits")
     p.add_argument(
         "--host-devices",
@@ -173,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     from .screen import screen, screen_sources
     from .study import monte_carlo
 
-    for name in ("t_final", "dt", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm"):
+    for name in ("t_final", "dt", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm", "tip_tol_mm"):
         value = getattr(args, name)
         if value is not None and (not math.isfinite(value) or value < 0 or (value == 0 and name in ("t_final", "dt"))):
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got {value}")
@@ -216,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
     uncertainty.validate(problem.model.n_states)
     if args.screen is not None:
         screen_sources(uncertainty, what="--screen")  # refuse before the study runs
-    spec = jf.Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3)
+    tip_tol = None if args.tip_tol_mm == 0 else args.tip_tol_mm * 1e-3
+    spec = jf.Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3, tip_tol_m=tip_tol)
     samples = sample(jax.random.key(args.seed), args.samples, uncertainty)
     result = monte_carlo(
         problem.controller,
