@@ -122,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        out = getattr(args, "out", None)
+        if out is not None:  # every command's output folder, checked before any computation
+            from jaxflex.io import check_output_dir
+
+            check_output_dir(out)
         return int(args.func(args) or 0)
     except ValueError as exc:  # bad input: one clear line, no traceback
         print(f"jaxflex {args.command}: error: {exc}", file=sys.stderr)

@@ -51,3 +51,31 @@ def test_count_options_refuse_bad_values_with_the_range(capsys):
             cli.main(argv)
         assert exc.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_every_command_refuses_an_output_path_that_cannot_be_a_folder(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for argv, message in (
+        (["tune", "--out", str(afile)], f"--out {afile} exists and is not a folder"),
+        (["montecarlo", "--out", str(afile / "sub")], f"--out {afile / 'sub'}: {afile} is not a folder"),
+        (["compare", "--out", str(afile)], "exists and is not a folder"),
+    ):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+    assert afile.read_text() == "x"
+
+
+def test_written_files_get_the_umask_mode_not_0600(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        jf.io.atomic_write_json(tmp_path / "a.json", {"x": 1})
+        assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
+        os.umask(0o077)
+        jf.io.atomic_write_text(tmp_path / "b.txt", "y")
+        assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o600
+    finally:
+        os.umask(old)
