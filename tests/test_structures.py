@@ -584,3 +584,20 @@ def test_simulate_and_montecarlo_run_a_controller_json(sim, tmp_path, capsys):
     if p50 is not None and p95 is not None:
         assert 0.0 < p50 <= p95 <= T_SIM
     capsys.readouterr()
+
+
+def test_a_job_reuses_a_built_model_and_monte_carlo_takes_the_tuned_reference(problem, model):
+    from tuning.montecarlo import monte_carlo
+    from tuning.sampling import sample
+
+    again = slew_problem("partial", "zv", model=model, t_final=T_SHORT)
+    assert again.model is model
+    with pytest.raises(ValueError, match="give params or model, not both"):
+        slew_problem("collocated", "quintic", model=model, params=jf.LinkParams.paper())
+    p = problem.replace(t_final=1.0)
+    samples = sample(jax.random.key(3), 2)
+    slower = jf.QuinticSlew.create(p.reference.stop, 0.9)
+    base = monte_carlo(p.controller, samples, p, progress=False)
+    moved = monte_carlo(p.controller, samples, p, reference=slower, progress=False)
+    # The reference given is the one simulated: a 0.9 s slew ends later than the 0.8 s one.
+    assert moved.nominal["slew_time_s"] > base.nominal["slew_time_s"] + 0.05

@@ -491,7 +491,7 @@ def _write_raw(res, out: pathlib.Path, fmt: str) -> None:
 def register(subparsers) -> None:
     """Add the ``tune`` and ``sweep`` subcommands."""
     p = subparsers.add_parser(
-        "tune", help="tune the SMC gains of every channel within the voltage limits (the main job)"
+        "tune", help="tune a controller and its slew within the voltage limits (the main job: collocated, quintic)"
     )
     p.add_argument("--config", help="TOML file (see tuning/config.py); default: the 45 deg slew job")
     p.add_argument("--out", required=True, help="output folder")

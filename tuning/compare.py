@@ -41,9 +41,9 @@ def _finite(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def _row_problem(structure: str, reference: str, t_final: float | None):
+def _row_problem(structure: str, reference: str, t_final: float | None, model: Any = None):
     overrides = {} if t_final is None or is_paper_job(structure, reference) else {"t_final": t_final}
-    return slew_problem(structure, reference, **overrides)
+    return slew_problem(structure, reference, model=model, **overrides)
 
 
 def _tune_row(problem, structure: str, reference: str, iterations: int, **kwargs):
@@ -171,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             raise ValueError(f"--resume: cannot read {out / 'comparison.json'} ({exc})") from None
     holdout = sample(jax.random.key(args.holdout_seed), args.samples, uncertainty)
+    model = jf.build_model(jf.LinkParams.paper())  # the nominal model of every row, built once
     n_steps_total = len(rows_wanted) + args.robust_best
     bar = jf.io.Progress(n_steps_total, "compare", stream=None if not args.quiet else io.StringIO())
     rows: list[dict] = []
@@ -190,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
 
     for structure, reference in rows_wanted:
         name = f"{structure}:{reference}"
-        problem = _row_problem(structure, reference, args.t_final)
+        problem = _row_problem(structure, reference, args.t_final, model)
         if name in done:
             rows.append(done[name])
             bar.update(1, f"{name} (from the previous run)")
@@ -228,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
             bar.update(1, f"{name} (from the previous run)")
             continue
         if r["name"] not in tuned:  # a resumed row: tune it again to start from it
-            problem = _row_problem(r["structure"], r["reference"], args.t_final)
+            problem = _row_problem(r["structure"], r["reference"], args.t_final, model)
             res = _tune_row(problem, r["structure"], r["reference"], args.iterations)
             tuned[r["name"]] = (problem, res.controller, res.reference)
         problem, ctrl, ref = tuned[r["name"]]
@@ -249,7 +250,7 @@ def run(args: argparse.Namespace) -> int:
         bar.update(1, f"{name}: pass {mc['pass_rate']:.1%}")
     bar.close()
 
-    limits = _row_problem(*rows_wanted[0], args.t_final).limits
+    limits = _row_problem(*rows_wanted[0], args.t_final, model).limits
     print(format_rows(rows, limits))
     # The responses overlaid: the best reference of every structure (by pass rate), on 2 slew horizons.
     best: dict[str, dict] = {}

@@ -216,6 +216,7 @@ def default_problem(
     modal_setpoints_m: Any = None,
     params: jf.LinkParams | None = None,
     n_elements: int = 40,
+    model: jf.Model | None = None,
     controller: str | jf.Controller = "decoupled",
     gains: jf.SMCGains | None = None,
     switching: str = "tanh",
@@ -228,6 +229,8 @@ def default_problem(
         modal_setpoints_m: modal tip set-points [m] (default zeros: vibration suppression).
         params: physical parameters (default ``jf.LinkParams.paper()``).
         n_elements: beam elements of the FEM model.
+        model: a ready nominal model (instead of ``params`` and ``n_elements``: building the
+            FEM model costs seconds, so a study of several jobs builds it once).
         controller: ``"decoupled"`` (the paper's ``jf.DecoupledSMC``, default), ``"joint"``
             (``jf.JointLinearisedSMC``) or a ready ``jf.Controller``.
         gains: starting SMC gains (default: the paper's, with ε from the problem's rule).
@@ -238,8 +241,12 @@ def default_problem(
         >>> problem = default_problem(t_final=10.0)
         >>> problem.reference.y  # [1.1 * pi / 4, 0, 0] m
     """
-    params = jf.LinkParams.paper() if params is None else params
-    model = jf.build_model(params, n_elements)
+    if model is None:
+        model = jf.build_model(jf.LinkParams.paper() if params is None else params, n_elements)
+    elif params is not None:
+        raise ValueError("default_problem: give params or model, not both")
+    elif not isinstance(model, jf.Model):
+        raise ValueError(f"model must be a jf.Model (jf.build_model), got {type(model).__name__}")
     n_modes = model.n_modes
     modal = np.zeros(n_modes) if modal_setpoints_m is None else np.asarray(modal_setpoints_m, dtype=float)
     if modal.shape != (n_modes,):

@@ -139,6 +139,7 @@ def slew_problem(
     gains: Any = None,
     params: jf.LinkParams | None = None,
     n_elements: int = 40,
+    model: jf.Model | None = None,
     **overrides: Any,
 ) -> TuningProblem:
     """The tuning job of ``structure`` tracking a ``reference`` slew of ``slew_deg``.
@@ -146,7 +147,9 @@ def slew_problem(
     A step (``reference="step"``) is the paper's job (``default_problem``: 40 s horizon, the
     settle-time cost). A slew gets a horizon of ``SLEW_T_FINAL`` s at dt = ``SLEW_DT`` s,
     the slew-time cost (``slew_weights``: the joint within 1 % and |tip| < 0.1 mm) and a
-    slew of ``duration_s`` to start from. ``overrides`` are ``TuningProblem`` fields.
+    slew of ``duration_s`` to start from. ``model``: a ready nominal model (built once for
+    several jobs) instead of ``params`` and ``n_elements``. ``overrides`` are ``TuningProblem``
+    fields.
     """
     check_names(structure, reference)
     if reference == "step":
@@ -155,6 +158,7 @@ def slew_problem(
             slew_deg=slew_deg,
             params=params,
             n_elements=n_elements,
+            model=model,
             controller=controller or "decoupled",
             gains=gains,
             switching=switching,
@@ -170,7 +174,9 @@ def slew_problem(
             f"duration_s must lie in [{DURATION_BOUNDS[0]:g}, {DURATION_BOUNDS[1]:g}] s, got {duration_s!r}"
         )
     settings = {"t_final": SLEW_T_FINAL, "dt": SLEW_DT, "weights": slew_weights(), **overrides}
-    base = default_problem(slew_deg=slew_deg, params=params, n_elements=n_elements, switching=switching, **settings)
+    base = default_problem(
+        slew_deg=slew_deg, params=params, n_elements=n_elements, model=model, switching=switching, **settings
+    )
     model = base.model
     ref = build_reference(reference, model, base.reference.y, duration_s)
     controller = build_structure(structure, model, gains, switching, dt=base.dt)

@@ -63,6 +63,7 @@ def monte_carlo(
     samples: Samples,
     problem: TuningProblem | None = None,
     *,
+    reference: Any = None,
     nominal_params: jf.LinkParams | None = None,
     uncertainty: Uncertainty | None = None,
     spec: jf.Spec | None = None,
@@ -85,6 +86,8 @@ def monte_carlo(
         problem: scenario, reference, horizon, dt and limits (default
             ``tuning.default_problem()``: 45° slew, 40 s, dt = 1 ms, 10 V / 200 V, commanded
             voltages applied unsaturated as in the tuner unless ``problem.saturate``).
+        reference: the reference to track (default ``problem.reference``); pass a tuned
+            pair as ``monte_carlo(result.controller, samples, problem, reference=result.reference)``.
         nominal_params: the parameters the samples were drawn around and ``problem.model``
             was built from (default ``jf.LinkParams.paper()``; checked).
         uncertainty: the ``Uncertainty`` the samples came from: supplies the sensor noise
@@ -117,6 +120,8 @@ def monte_carlo(
     problem = default_problem() if problem is None else problem
     if not isinstance(problem, TuningProblem):
         raise ValueError(f"problem must be a tuning.TuningProblem, got {type(problem).__name__}")
+    if reference is not None:
+        problem = problem.replace(reference=reference)
     problem.validate()
     controller = problem.controller if controller is None else controller
     check_controller(controller, problem)
