@@ -44,6 +44,11 @@ from ._metrics import trajectory_metrics as trajectory_metrics
 from ._recorders import Recorder as Recorder
 from ._recorders import RunningMetrics as RunningMetrics
 from ._recorders import Store as Store
+from ._statespace import StateSpace as StateSpace
+from ._statespace import closed_loop_statespace as closed_loop_statespace
+from ._statespace import frequency_response as frequency_response
+from ._statespace import to_control as to_control
+from ._statespace import to_statespace as to_statespace
 from ._trajectory import Trajectory as Trajectory
 from .controllers import LQR as LQR
 from .controllers import CollocatedSMC as CollocatedSMC
@@ -94,16 +99,19 @@ __all__ = [
     "Setpoint",
     "ShapedSlew",
     "Spec",
+    "StateSpace",
     "Store",
     "Trajectory",
     "as_reference",
     "build_model",
     "check_step_size",
     "closed_loop_jacobian",
+    "closed_loop_statespace",
     "control_law",
     "controllers",
     "decouple",
     "final_error",
+    "frequency_response",
     "joint_settle_time",
     "max_modal_tip",
     "max_stable_dt",
@@ -119,5 +127,7 @@ __all__ = [
     "sliding_surface",
     "switch",
     "tip_deflection",
+    "to_control",
+    "to_statespace",
     "trajectory_metrics",
 ]
