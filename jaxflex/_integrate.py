@@ -334,10 +334,14 @@ def simulate(
     if is_concrete(x0, u_limit):
         if not np.all(np.isfinite(np.asarray(x0))):
             raise ValueError(f"x0 must be finite, got {fmt(x0)}")
-        check_positive("u_limit", np.where(np.isinf(np.asarray(u_limit)), 1.0, np.asarray(u_limit)))
+        # One rule for limits: finite and > 0, or +inf for no limit (-inf and NaN are refused).
+        lim = np.asarray(u_limit)
+        if np.any(np.isnan(lim) | (lim <= 0)):
+            raise ValueError(f"u_limit must be > 0 per input [V] (+inf: no limit), got {fmt(lim)}")
     if is_concrete(plant, controller, u_limit_given):
-        if not np.all(np.isfinite(np.asarray(plant.A))) or not np.all(np.isfinite(np.asarray(plant.B))):
-            raise ValueError("the plant holds non-finite values: check the parameters")
+        bad = [n for n in ("A", "B", "C") if not np.all(np.isfinite(np.asarray(getattr(plant, n))))]
+        if bad:
+            raise ValueError(f"the plant's {', '.join(bad)} hold non-finite values: check the parameters")
         check_step_size(plant, controller, float(dt), u_limit_given)
 
     return _run_jit(

@@ -99,7 +99,8 @@ def settle_time(t: jax.Array, y: jax.Array, target: jax.Array, tol: float = 0.01
     (n_samples,).
     """
     scale = target if scale is None else scale
-    return _last_time(t, jnp.abs(y - target) > tol * jnp.abs(scale))
+    # ~(inside) rather than (outside): a NaN sample counts as outside, never as settled.
+    return _last_time(t, ~(jnp.abs(y - target) <= tol * jnp.abs(scale)))
 
 
 def joint_settle_time(traj: Trajectory, tol: float = 0.01) -> jax.Array:
@@ -118,8 +119,8 @@ def _last_time(t: jax.Array, outside: jax.Array) -> jax.Array:
 def slew_time(traj: Trajectory, tol: float = 0.01, tip_tol_m: float = 1e-4) -> jax.Array:
     """Slew time [s]: last time the joint is outside ``tol`` of the slew about its final target
     r_1(T), or |w(L)| > ``tip_tol_m``."""
-    outside = jnp.abs(traj.y[:, 0] - traj.r[-1, 0]) > tol * jnp.abs(slew(traj))
-    outside |= jnp.abs(tip_deflection(traj)) > tip_tol_m
+    outside = ~(jnp.abs(traj.y[:, 0] - traj.r[-1, 0]) <= tol * jnp.abs(slew(traj)))  # NaN: outside
+    outside |= ~(jnp.abs(tip_deflection(traj)) <= tip_tol_m)
     return _last_time(traj.t, outside)
 
 

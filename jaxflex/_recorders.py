@@ -116,9 +116,10 @@ class RunningMetrics(Recorder):
             jnp.maximum(peak_tip, jnp.abs(tip)),
         )
         r = loop.reference(i * loop.dt)[0]
-        last_out = jnp.where(jnp.abs(y[0] - r[0]) > band, i, last_out)  # tracking: against r_1(t)
-        not_there = jnp.abs(y[0] - r_final) > band  # the slew: against its final target r_1(T)
-        last_slew = jnp.where(not_there | (jnp.abs(tip) > self.tip_tol_m), i, last_slew)
+        # ~(inside) rather than (outside): a NaN sample counts as outside, never as settled.
+        last_out = jnp.where(~(jnp.abs(y[0] - r[0]) <= band), i, last_out)  # tracking: against r_1(t)
+        not_there = ~(jnp.abs(y[0] - r_final) <= band)  # the slew: against its final target r_1(T)
+        last_slew = jnp.where(not_there | ~(jnp.abs(tip) <= self.tip_tol_m), i, last_slew)
         return peaks, (last_out, last_slew)
 
     def update(self, loop: Any, carry: Any, i: jax.Array, x: jax.Array, x_new: jax.Array, u: jax.Array) -> Any:

@@ -45,7 +45,7 @@ def sim(setup, **kw):
         (dict(x0=jnp.zeros(5)), r"x0 must have shape \(6,\), got shape \(5,\)"),
         (dict(x0=jnp.full(6, jnp.inf)), r"x0 must be finite"),
         (dict(u_limit=jnp.array([10.0, 200.0])), r"u_limit must have shape \(3,\)"),
-        (dict(u_limit=-5.0), r"u_limit must be > 0, got"),
+        (dict(u_limit=-5.0), r"u_limit must be > 0 per input \[V\] \(\+inf: no limit\), got"),
         (dict(gains=jf.SMCGains.create([10.0, 10.0], [10.0, 0.1], [0.01, 1e-4])), r"gains.lam must have shape \(3,\)"),
         (dict(gains=jf.SMCGains.create(-1.0, [10.0, 0.1, 0.01], 1e-3)), r"gains.lam must be > 0, got \[-1, -1, -1\]"),
         (dict(gains=jf.SMCGains.create(10.0, [10.0, 0.1, 0.01], 0.0)), r"gains.eps must be > 0"),
