@@ -31,14 +31,11 @@ import numpy as np
 
 from .argtypes import non_negative_int, positive_int
 from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
+from .montecarlo.stats import slew_time_percentiles
 from .structures import REFERENCES, SLEW_T_FINAL, STRUCTURES, is_paper_job, slew_problem, structure_space
 
 #: The rows of a full comparison: every structure on every reference.
 ROWS = tuple((s, r) for s in STRUCTURES for r in REFERENCES)
-
-
-def _finite(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
 
 
 def _row_problem(structure: str, reference: str, t_final: float | None, model: Any = None):
@@ -60,15 +57,13 @@ def _mc_row(problem, controller, reference, samples) -> dict[str, Any]:
     res = monte_carlo(
         controller, samples, p, progress=False, batch_size=min(1024, int(np.shape(samples.tip_deflection)[0]) + 1)
     )
-    slew = np.nan_to_num(res.per_sample["slew_time_s"], nan=np.inf)
-    with np.errstate(invalid="ignore"):  # inf - inf between two unfinished samples
-        p50, p95 = np.percentile(slew, [50, 95])
+    p50, p95 = slew_time_percentiles(res.per_sample)
     f = res.summary["failures"]
     return {
         "pass_rate": res.pass_rate,
         "n_pass": res.summary["n_pass"],
-        "slew_time_p50_s": _finite(p50),
-        "slew_time_p95_s": _finite(p95),
+        "slew_time_p50_s": p50,
+        "slew_time_p95_s": p95,
         "diverged": f["diverged"],
         "over_voltage": f["any_voltage"],
         "not_done": f["not_settled"],

@@ -233,18 +233,7 @@ def problem_from_config(cfg: dict, structure: str | None = None, reference: str 
     reference = p["reference"] if reference is None else reference
     if not is_paper_job(structure, reference):
         return _slew_problem_from_config(cfg, structure, reference)
-    weights = CostWeights(
-        settle=c["w_settle"],
-        slew=c["w_slew"],
-        track=c["w_track"],
-        vibration=c["w_vibration"],
-        voltage=c["w_voltage"],
-        effort=c["w_effort"],
-        chatter=c["w_chatter"],
-        settle_width=c["settle_width"],
-        vib_scale_m=c["vib_scale_mm"] * 1e-3,
-        voltage_margin=c["voltage_margin"],
-    )
+    weights = CostWeights(**{name: c[key] for key, name in _WEIGHT_KEYS.items()}, vib_scale_m=c["vib_scale_mm"] * 1e-3)
     problem = default_problem(
         slew_deg=p["slew_deg"],
         modal_setpoints_m=[x * 1e-3 for x in p["modal_setpoints_mm"]],

@@ -102,13 +102,14 @@ def _listify(tree: Any) -> Any:
     return tree
 
 
+def _key(path: Any) -> str:
+    """A pytree key path as the dotted field name of ``fields`` (``"gains.lam"``)."""
+    return ".".join(str(getattr(p, "name", getattr(p, "key", p))) for p in path)
+
+
 def _fields(controller: Any) -> dict[str, Any]:
     """The controller's array leaves by dotted path."""
-    out = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(controller)[0]:
-        key = ".".join(str(getattr(p, "name", getattr(p, "key", p))) for p in path)
-        out[key] = np.asarray(leaf)
-    return out
+    return {_key(path): np.asarray(leaf) for path, leaf in jax.tree_util.tree_flatten_with_path(controller)[0]}
 
 
 def controller_record(problem: Any, controller: Any = None, reference: Any = None, **extra: Any) -> dict[str, Any]:
@@ -220,7 +221,7 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
         leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
         new = []
         for p, leaf in leaves:
-            key = ".".join(str(getattr(q, "name", getattr(q, "key", q))) for q in p)
+            key = _key(p)
             value = jnp.asarray(fields[key], dtype=leaf.dtype)
             if value.shape != leaf.shape:
                 raise ValueError(f"fields.{key} must have shape {leaf.shape}, got {value.shape}")

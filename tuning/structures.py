@@ -62,10 +62,14 @@ def hub_inertia_ratio(model: jf.Model) -> float:
     return float(m[0, 0] / j_hub)
 
 
+def _hub_rate(model: jf.Model, dt: float) -> float:
+    return 0.25 * jf.RK4_STABILITY_LIMIT / dt / hub_inertia_ratio(model)
+
+
 def hub_rate_limit(problem: TuningProblem) -> float:
     """Largest λ and k/ε [1/s] of a collocated joint channel: each at most a quarter of RK4's
     limit / dt divided by ``hub_inertia_ratio`` (their sum sets the loop's fast pole)."""
-    return 0.25 * jf.RK4_STABILITY_LIMIT / problem.dt / hub_inertia_ratio(problem.model)
+    return _hub_rate(problem.model, problem.dt)
 
 
 def is_paper_job(structure: str, reference: str) -> bool:
@@ -83,13 +87,10 @@ def check_names(structure: str, reference: str) -> None:
 
 def starting_gains(structure: str, model: jf.Model, dt: float) -> jf.SMCGains | None:
     """Starting SMC gains of a structure (None for ``lqr``): stable and within the limits."""
+    if structure in ("decoupled", "joint", "lqr"):
+        return None  # the paper's gains (default_problem); the LQR has weights, not gains
     n = model.n_outputs
-    if structure in ("decoupled", "joint"):
-        return None  # the paper's gains (default_problem)
-    if structure == "lqr":
-        return None
-    hub = 0.25 * jf.RK4_STABILITY_LIMIT / dt / hub_inertia_ratio(model)
-    lam = rate = min(5.0, 0.5 * hub)
+    lam = rate = min(5.0, 0.5 * _hub_rate(model, dt))
     if structure == "collocated":
         return jf.SMCGains.create(lam, 5.0, 5.0 / rate)
     k = np.r_[5.0, np.full(n - 1, 1e-3)]
@@ -256,6 +257,5 @@ def reference_report(reference: Any) -> dict[str, Any]:
                 "times_s": np.asarray(times, float).tolist(),
             },
         )
-        out["kind"] = ref.kind
         return out
     raise ValueError(f"no report for a reference of type {type(ref).__name__}")

@@ -177,6 +177,7 @@ def run(args: argparse.Namespace) -> int:
     from ..problem import default_problem
     from ..sampling import sample
     from .screen import screen, screen_sources
+    from .stats import slew_time_percentiles
     from .study import monte_carlo
 
     for name in ("t_final", "dt", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm", "tip_tol_mm"):
@@ -236,13 +237,8 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     summary = dict(result.summary)
-    # Percentiles over every sample: a diverged or unfinished slew counts as infinitely late.
-    slew_all = np.nan_to_num(result.per_sample["slew_time_s"], nan=np.inf)
-    with np.errstate(invalid="ignore"):  # inf - inf between two unfinished samples
-        p50, p95 = (float(v) for v in np.percentile(slew_all, [50, 95]))
-    summary.update(
-        slew_time_p50_s=p50 if math.isfinite(p50) else None, slew_time_p95_s=p95 if math.isfinite(p95) else None
-    )
+    p50, p95 = slew_time_percentiles(result.per_sample)
+    summary.update(slew_time_p50_s=p50, slew_time_p95_s=p95)
     summary.update(seed=args.seed, gains_source=source, devices=[str(d) for d in jax.devices()[: summary["n_devices"]]])
     out = pathlib.Path(args.out)
     jf.io.atomic_write_json(out / "summary.json", summary)
