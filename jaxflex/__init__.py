@@ -22,6 +22,7 @@ if _os.environ.get("JAXFLEX_ENABLE_X64", "1") != "0":
 from . import controllers as controllers
 from . import io as io
 from . import plant as plant
+from . import plots as plots
 from . import references as references
 from ._integrate import RK4_STABILITY_LIMIT as RK4_STABILITY_LIMIT
 from ._integrate import SensorNoise as SensorNoise
@@ -67,6 +68,7 @@ from .controllers._smc import sliding_surface as sliding_surface
 from .controllers._smc import switch as switch
 from .plant import LinkParams as LinkParams
 from .plant import Model as Model
+from .plant import Rig as Rig
 from .plant import build_model as build_model
 from .references import QuinticSlew as QuinticSlew
 from .references import Reference as Reference
@@ -93,6 +95,7 @@ __all__ = [
     "QuinticSlew",
     "Recorder",
     "Reference",
+    "Rig",
     "RunningMetrics",
     "SMCGains",
     "SensorNoise",
@@ -117,6 +120,7 @@ __all__ = [
     "max_stable_dt",
     "peak_voltage",
     "plant",
+    "plots",
     "reaching_time",
     "references",
     "relative_degrees",

@@ -30,20 +30,21 @@ def _plugin_registrars() -> list:
     return [ep.load() for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda ep: ep.name)]
 
 
-def _model_report(n_elements: int, n_modes: int, cross: bool) -> dict:
+def _model_report(rig) -> dict:
     import jaxflex as jf
 
-    params = jf.LinkParams.paper(n_modes)
-    model = jf.build_model(params, n_elements, n_modes, pzt_cross_stiffness=cross)
-    dec = jf.decouple(model)
+    params = rig.params
+    model = rig.model()
 
     def mat(a):
         return np.asarray(a).tolist()
 
-    return {
-        "n_elements": n_elements,
-        "n_modes": n_modes,
-        "pzt_cross_stiffness": cross,
+    report = {
+        "n_elements": rig.n_elements,
+        "n_modes": rig.n_modes,
+        "n_patches": rig.n_patches,
+        "pzt_cross_stiffness": rig.pzt_cross_stiffness,
+        "plant": rig.to_table(),
         "omega_rad_s": mat(model.omega),
         "freq_hz": mat(np.asarray(model.omega) / (2 * np.pi)),
         "phi_tip": mat(model.phi_tip),
@@ -53,10 +54,36 @@ def _model_report(n_elements: int, n_modes: int, cross: bool) -> dict:
         "Kp": mat(model.Kp),
         "H": mat(model.H),
         "f": mat(model.f),
-        "relative_degree": list(dec.relative_degree),
-        "F": mat(dec.F),
-        "G": mat(dec.G),
     }
+    if rig.n_patches == rig.n_modes:  # the paper's full decoupling needs a square D
+        dec = jf.decouple(model)
+        report.update(relative_degree=list(dec.relative_degree), F=mat(dec.F), G=mat(dec.G))
+    return report
+
+
+def _rig_from_args(args: argparse.Namespace):
+    """The rig of ``jaxflex model``: the ``[plant]`` table of --config, else the default preset."""
+    import jaxflex as jf
+
+    if args.config is None:
+        n_modes = 2 if args.n_modes is None else args.n_modes
+        n_elements = 40 if args.n_elements is None else args.n_elements
+        lo, hi = max(4, 2 * n_modes), jf.plant.MAX_ELEMENTS
+        if not lo <= n_elements <= hi:
+            raise ValueError(f"--n-elements must lie in [{lo}, {hi}] for {n_modes} modes, got {n_elements}")
+        rig = jf.Rig.paper(n_modes, n_elements)
+        if args.diagonal_pzt_stiffness:
+            rig = jf.Rig(rig.params, rig.n_elements, False)
+        return rig, f"default preset, {rig.n_elements} elements, {rig.n_modes} modes"
+    given = [f"--{n.replace('_', '-')}" for n in ("n_elements", "n_modes") if getattr(args, n) is not None]
+    if args.diagonal_pzt_stiffness:
+        given.append("--diagonal-pzt-stiffness")
+    if given:
+        raise ValueError(
+            f"{given[0]} with --config: set it in the file's [plant] table (n_elements, n_modes, pzt_cross_stiffness)"
+        )
+    rig = jf.Rig.from_toml(args.config, allow_missing=True)
+    return rig, f"rig of {args.config}, {rig.n_elements} elements, {rig.n_modes} modes, {rig.n_patches} patches"
 
 
 def _print_matrix(name: str, unit: str, a) -> None:
@@ -67,11 +94,22 @@ def _print_matrix(name: str, unit: str, a) -> None:
 
 
 def _run_model(args: argparse.Namespace) -> int:
-    report = _model_report(args.n_elements, args.n_modes, not args.diagonal_pzt_stiffness)
+    rig, label = _rig_from_args(args)
+    if args.plot is not None:
+        from jaxflex.io import check_output_dir
+
+        check_output_dir(args.plot, "--plot")
+    report = _model_report(rig)
+    if args.plot is not None:
+        import jaxflex as jf
+
+        name = "the default preset" if args.config is None else str(args.config)
+        paths = jf.plots.plot_model(rig.model(), rig.params, args.plot, name=name)
+        print(f"wrote {', '.join(str(p) for p in paths)}", file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"jaxflex model: default preset, {args.n_elements} elements, {args.n_modes} modes")
+    print(f"jaxflex model: {label}")
     print(f"beam thickness t_b = {report['t_b_m'] * 1e3:.3f} mm")
     for i, (w, fz, tip) in enumerate(zip(report["omega_rad_s"], report["freq_hz"], report["phi_tip"]), 1):
         print(f"mode {i}: omega = {w:10.4f} rad/s  ({fz:8.4f} Hz), phi(L) = {tip:.6f}")
@@ -81,22 +119,32 @@ def _run_model(args: argparse.Namespace) -> int:
     _print_matrix("Kp (PZT)", "N/m", report["Kp"])
     _print_matrix("H", "N m s | N s/m", report["H"])
     _print_matrix("f", "N m/V | N/V", report["f"])
-    print(f"relative degrees: {report['relative_degree']}")
-    _print_matrix("F = -D^-1 C A^2", "V per state unit", report["F"])
-    _print_matrix("G = D^-1", "V s^2/m", report["G"])
+    if "F" in report:
+        print(f"relative degrees: {report['relative_degree']}")
+        _print_matrix("F = -D^-1 C A^2", "V per state unit", report["F"])
+        _print_matrix("G = D^-1", "V s^2/m", report["G"])
+    else:
+        print(f"no full decoupling: {rig.n_patches} patches for {rig.n_modes} modes (it needs one per mode)")
     return 0
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "model", help="print the frequencies, matrices and decoupling gains of the default preset"
+        "model",
+        help="print the frequencies, matrices and decoupling gains of a rig (default: the paper's); --plot draws it",
     )
-    p.add_argument("--n-elements", type=int, default=40, help="beam elements (default 40)")
-    p.add_argument("--n-modes", type=int, default=2, choices=(1, 2, 3, 4), help="flexible modes (default 2)")
+    p.add_argument(
+        "--config", help="TOML file whose [plant] table is the rig (README: Modelling your own rig)"
+    )
+    p.add_argument("--n-elements", type=int, default=None, help="beam elements (default 40; not with --config)")
+    p.add_argument(
+        "--n-modes", type=int, default=None, choices=(1, 2, 3, 4), help="flexible modes (default 2; not with --config)"
+    )
     p.add_argument(
         "--diagonal-pzt-stiffness", action="store_true", help="keep only the diagonal of Kp (the paper's assumption)"
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    p.add_argument("--plot", metavar="DIR", help="write mode_shapes.png, poles.png and bode.png to DIR")
     p.set_defaults(func=_run_model)
 
 

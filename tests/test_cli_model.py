@@ -36,7 +36,7 @@ def test_console_script_reports_bad_input_with_exit_code_2():
         [sys.executable, "-m", "jaxflex.cli", "model", "--n-elements", "2"], capture_output=True, text=True
     )
     assert proc.returncode == 2
-    assert "n_elements must be an integer >= 4" in proc.stderr
+    assert "--n-elements must lie in [4, 400] for 2 modes, got 2" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 

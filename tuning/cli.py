@@ -112,17 +112,19 @@ def _check_robust_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--holdout-seed must differ from --seed ({args.seed}): the held-out plants must be new ones")
 
 
-def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncertainty) -> dict:
-    """Pass rates of each controller on ``n`` plants drawn from ``uncertainty`` with ``jax.random.key(seed)``."""
+def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncertainty, rig: jf.Rig) -> dict:
+    """Pass rates of each controller on ``n`` plants drawn from ``uncertainty`` around ``rig`` with
+    ``jax.random.key(seed)``."""
     import jax
 
     from .montecarlo import monte_carlo
     from .sampling import sample
 
-    samples = sample(jax.random.key(seed), n, uncertainty)
+    samples = sample(jax.random.key(seed), n, uncertainty, rig.params)
     out = {"n_samples": n, "seed": seed, "saturate": bool(problem.saturate), "t_final": problem.t_final}
     for name, controller in columns.items():
-        res = monte_carlo(controller, samples, problem, progress=False, batch_size=min(batch_size, n + 1))
+        res = monte_carlo(controller, samples, problem, progress=False, batch_size=min(batch_size, n + 1),
+                          nominal_params=rig.params, pzt_cross_stiffness=rig.pzt_cross_stiffness)  # fmt: skip
         f = res.summary["failures"]
         out[name] = {
             "pass_rate": res.pass_rate,
@@ -141,6 +143,15 @@ def _holdout(problem, columns: dict, n: int, seed: int, batch_size: int, uncerta
 def _describe_uncertainty(u) -> str:
     spreads = ", ".join(f"{k} {v:.3g}" for k, v in u.relative.items()) or "no parameter spread"
     return f"{u.kind} spreads {spreads}; patch shift {u.patch_shift_m * 1e3:g} mm"
+
+
+def _describe_rig(rig: jf.Rig, model: jf.Model) -> str:
+    p = rig.params
+    omega = ", ".join(f"{w:.1f}" for w in np.asarray(model.omega, float))
+    return (
+        f"L {float(p.L):g} m, E {float(p.E):.3g} Pa, rho {float(p.rho):g} kg/m^3, {rig.n_patches} patches, "
+        f"{rig.n_modes} modes (omega {omega} rad/s), {rig.n_elements} elements"
+    )
 
 
 def _inputs(problem) -> list[str]:
@@ -175,6 +186,8 @@ def _run_tune(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.out)
     if args.resume and not (out / "checkpoint.json").exists():
         raise ValueError(f"--resume: no checkpoint at {out / 'checkpoint.json'}")
+    if any(k.startswith("plant.") for k in cfg["given"]):
+        print(f"jaxflex tune: rig of {args.config}: {_describe_rig(cfg['rig'], problem.model)}")
     print(
         f"jaxflex tune: {structure} controller, {reference} reference, slew {cfg['problem']['slew_deg']:g} deg, "
         f"horizon {problem.t_final:g} s, dt {problem.dt:g} s, {problem.switching or 'no'} switching, "
@@ -185,7 +198,8 @@ def _run_tune(args: argparse.Namespace) -> int:
                   **kwargs)  # fmt: skip
     t_after = time.perf_counter()
     s = result.summary
-    start = "paper gains" if paper else "start"
+    # "paper gains" only where they are: the paper's job started from no [initial] of its own.
+    start = "paper gains" if paper and not any(k.startswith("initial.") for k in cfg["given"]) else "start"
     print(format_table({start: s["initial"], "tuned": s["tuned"]}, problem.limits))
     print(
         f"closed-loop simulations: {result.n_simulations} (each with its reverse pass), "
@@ -204,7 +218,7 @@ def _run_tune(args: argparse.Namespace) -> int:
     plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
     u_limit = problem.limits if problem.saturate else None
-    write_controller(out / "controller.json", problem, result.controller, result.reference)
+    write_controller(out / "controller.json", problem, result.controller, result.reference, rig=cfg["rig"])
     jf.io.atomic_write_json(
         out / "history.json",
         {
@@ -264,8 +278,9 @@ def _run_robust(
     )
     uncertainty = uncertainty_from_args(args)
     print(f"  plants drawn from: {_describe_uncertainty(uncertainty)}")
-    train = sample(jax.random.key(args.seed), args.robust, uncertainty)
-    plants = build_plants(train.params, int(cfg["problem"]["n_elements"]), nominal_problem.model.n_modes)
+    rig = cfg["rig"]
+    train = sample(jax.random.key(args.seed), args.robust, uncertainty, rig.params)
+    plants = build_plants(train.params, rig.n_elements, rig.n_modes, pzt_cross_stiffness=rig.pzt_cross_stiffness)
     quiet = args.quiet
     t_nom = time.perf_counter()
     # The nominal job as `jaxflex tune` runs it (saturation as configured: where the commanded
@@ -281,7 +296,7 @@ def _run_robust(
     s, sn = result.summary, nominal.summary
     columns = {"start gains": nominal.initial_controller, "nominal-tuned": nominal.controller,
                "robust-tuned": result.controller}  # fmt: skip
-    holdout = _holdout(problem, columns, n_holdout, holdout_seed, 1024, uncertainty)
+    holdout = _holdout(problem, columns, n_holdout, holdout_seed, 1024, uncertainty, rig)
     table = {"start gains": sn["initial"], "nominal-tuned": sn["tuned"], "robust-tuned": s["tuned"]}
     print("on the nominal plant (saturated for the robust-tuned column):")
     print(format_table(table, problem.limits))
@@ -300,7 +315,7 @@ def _run_robust(
     plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
     jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})
-    write_controller(out / "controller.json", problem, result.controller, result.reference)
+    write_controller(out / "controller.json", problem, result.controller, result.reference, rig=cfg["rig"])
     summary = {
         **_summary_header(problem, sn["initial"], s["tuned"], s["iterations"]),
         **(job or {}),

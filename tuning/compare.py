@@ -50,12 +50,18 @@ def _tune_row(problem, structure: str, reference: str, iterations: int, **kwargs
     return tune(problem, space, iterations=iterations, progress=False, **kwargs)
 
 
-def _mc_row(problem, controller, reference, samples) -> dict[str, Any]:
+def _mc_row(problem, controller, reference, samples, rig) -> dict[str, Any]:
     from .montecarlo import monte_carlo
 
     p = problem.replace(controller=controller, reference=reference)
     res = monte_carlo(
-        controller, samples, p, progress=False, batch_size=min(1024, int(np.shape(samples.tip_deflection)[0]) + 1)
+        controller,
+        samples,
+        p,
+        progress=False,
+        batch_size=min(1024, int(np.shape(samples.tip_deflection)[0]) + 1),
+        nominal_params=rig.params,
+        pzt_cross_stiffness=rig.pzt_cross_stiffness,
     )
     p50, p95 = slew_time_percentiles(res.per_sample)
     f = res.summary["failures"]
@@ -144,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
 
     import jaxflex as jf
 
-    from .export import write_controller
+    from .export import closed_loop_bode, note_unused_sections, write_controller
     from .montecarlo import build_plants
     from .report import plot_trajectory
     from .sampling import sample
@@ -165,12 +171,20 @@ def run(args: argparse.Namespace) -> int:
             done = {r["name"]: r for r in previous["rows"]}
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             raise ValueError(f"--resume: cannot read {out / 'comparison.json'} ({exc})") from None
-    holdout = sample(jax.random.key(args.holdout_seed), args.samples, uncertainty)
-    model = jf.build_model(jf.LinkParams.paper())  # the nominal model of every row, built once
+    rig = jf.Rig.paper()
+    if args.config is not None:
+        from .config import load_config
+
+        cfg = load_config(args.config)
+        note_unused_sections(cfg, "compare", args.config)
+        rig = cfg["rig"]
+    holdout = sample(jax.random.key(args.holdout_seed), args.samples, uncertainty, rig.params)
+    model = rig.model()  # the nominal model of every row, built once
     n_steps_total = len(rows_wanted) + args.robust_best
     bar = jf.io.Progress(n_steps_total, "compare", stream=None if not args.quiet else io.StringIO())
     rows: list[dict] = []
     tuned: dict[str, tuple[Any, Any, Any]] = {}
+    closed: dict[str, Any] = {}  # closed-loop poles and bandwidth of the plotted rows
 
     def save() -> None:
         doc = {
@@ -180,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
             "uncertainty": {"preset": args.uncertainty or "default", **uncertainty.to_dict()},
             "iterations": args.iterations,
             "spec": jf.Spec().to_dict(),
+            "plant": rig.to_table(),
+            "closed_loop": closed,
             "wall_time_s": time.perf_counter() - t0,
         }
         jf.io.atomic_write_json(out / "comparison.json", doc)
@@ -193,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         t_row = time.perf_counter()
         result = _tune_row(problem, structure, reference, args.iterations)
-        mc = _mc_row(problem, result.controller, result.reference, holdout)
+        mc = _mc_row(problem, result.controller, result.reference, holdout, rig)
         row = {
             "name": name,
             "structure": structure,
@@ -209,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
         rows.append(row)
         tuned[name] = (problem, result.controller, result.reference)
         write_controller(out / "rows" / name.replace(":", "-") / "controller.json", problem, result.controller,
-                         result.reference)  # fmt: skip
+                         result.reference, rig=rig)  # fmt: skip
         save()
         bar.update(1, f"{name}: pass {mc['pass_rate']:.1%}")
 
@@ -229,18 +245,20 @@ def run(args: argparse.Namespace) -> int:
             tuned[r["name"]] = (problem, res.controller, res.reference)
         problem, ctrl, ref = tuned[r["name"]]
         t_row = time.perf_counter()
-        train = sample(jax.random.key(args.seed), args.robust, uncertainty)
-        plants = build_plants(train.params, int(problem.model.nodal.shape[0]) // 2 - 1, problem.model.n_modes)
+        train = sample(jax.random.key(args.seed), args.robust, uncertainty, rig.params)
+        plants = build_plants(train.params, rig.n_elements, rig.n_modes, pzt_cross_stiffness=rig.pzt_cross_stiffness)
         rp = problem.replace(saturate=True, controller=ctrl, reference=ref)
         risk = "pass" if is_paper_job(r["structure"], r["reference"]) else "cvar"  # as jaxflex tune --robust
         res = _tune_row(rp, r["structure"], r["reference"], args.robust_iterations, plants=plants, risk=risk)
-        mc = _mc_row(rp, res.controller, res.reference, holdout)
+        mc = _mc_row(rp, res.controller, res.reference, holdout, rig)
         rows.append({
             **r, "name": name, "robust": True, "nominal": _nominal(res.summary["tuned"]), "montecarlo": mc,
             "reference_tuned": reference_report(res.reference), "wall_time_s": time.perf_counter() - t_row,
             "n_train": args.robust,
         })  # fmt: skip
-        write_controller(out / "rows" / name.replace(":", "-") / "controller.json", rp, res.controller, res.reference)
+        write_controller(
+            out / "rows" / name.replace(":", "-") / "controller.json", rp, res.controller, res.reference, rig=rig
+        )
         save()
         bar.update(1, f"{name}: pass {mc['pass_rate']:.1%}")
     bar.close()
@@ -261,9 +279,11 @@ def run(args: argparse.Namespace) -> int:
     if trajs:
         first = next(iter(tuned.values()))[0]
         plot_trajectory(trajs, out / "responses.png", limits, float(np.asarray(first.model.length)))
+    if trajs:
+        closed.update(closed_loop_bode({n: tuned[n][1] for n in trajs}, model, out / "closed_loop_bode.png"))
     _write_csv(rows, out / "comparison.csv")
     save()
-    print(f"wrote {out}/comparison.json, comparison.csv, responses.png, rows/*/controller.json "
+    print(f"wrote {out}/comparison.json, comparison.csv, responses.png, closed_loop_bode.png, rows/*/controller.json "
           f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
     return 0
 
@@ -274,6 +294,7 @@ def register(subparsers) -> None:
         "compare", help="tune every controller structure on every reference; Monte Carlo pass rates side by side"
     )
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--config", help="TOML file whose [plant] is the rig of every row (default: the paper's rig)")
     p.add_argument("--rows", help="STRUCTURE:REFERENCE[,...] (default: every structure on every reference)")
     p.add_argument("--iterations", type=non_negative_int, default=150, help="nominal tuning iterations per row (150)")
     p.add_argument("--samples", type=positive_int, default=1024, help="held-out Monte Carlo plants per row (1024)")

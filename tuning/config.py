@@ -1,9 +1,15 @@
-"""TOML configuration of ``jaxflex tune`` / ``jaxflex sweep``, validated before any computation.
+"""TOML configuration of every jaxflex command that builds a model, validated before any computation.
 
 Every key has a type and a range; an unknown key, a wrong type or a value out of range
 raises ``ValueError`` naming the key (``jaxflex`` turns it into exit code 2). All keys are
-optional; the defaults are the main job (45° slew, zero modal set-points, motor ±10 V,
-PZTs ±200 V, paper gains as the start). Example::
+optional; the defaults are the main job on the paper's rig (45° slew, motor ±10 V, PZTs
+±200 V). ``[plant]`` is the rig (``jaxflex.Rig``: every ``LinkParams`` field, ``n_modes``,
+``n_elements``; README, "Modelling your own rig"); its modes and patches set the length of
+the per-channel lists below. Example::
+
+    [plant]
+    L = 0.6               # m
+    E = 2.0e11            # Pa
 
     [problem]
     slew_deg = 45.0
@@ -34,6 +40,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 import jaxflex as jf
 
@@ -93,83 +100,111 @@ def _list(item: Callable[[str, Any], Any], n: int, *, scalar_ok: bool = False):
     return check
 
 
-_N_CH = 1 + N_MODES
 _POS = _num(0.0, 1e6, lo_open=True)
+#: The sections of a config besides ``[plant]`` (``jaxflex.Rig``, validated by ``Rig.from_table``).
+SECTIONS = ("plant", "problem", "limits", "cost", "tuner", "initial")
 
-SCHEMA: dict[str, dict[str, tuple[Callable[[str, Any], Any], Any]]] = {
-    "problem": {
-        "slew_deg": (_num(0.0, 180.0, lo_open=True), 45.0),
-        "modal_setpoints_mm": (_list(_num(-100.0, 100.0), N_MODES), [0.0] * N_MODES),
-        "t_final": (_num(0.0, 1e4, lo_open=True), 40.0),
-        "dt": (_num(0.0, 0.01, lo_open=True), 1e-3),
-        "switching": (_choice(jf.SWITCHING), "tanh"),
-        "saturate": (_boolean, False),
-        "eps_rule": (_choice(EPS_RULES), "rate"),
-        "eps_rate": (_num(0.0, 1e6, lo_open=True), 1000.0),
-        "eps_courant": (_num(0.0, 1.39, lo_open=True), 1.0),
-        "n_elements": (_num(4, 400, integer=True), 40),
-        "controller": (_choice(STRUCTURES), MAIN_STRUCTURE),
-        "reference": (_choice(REFERENCES), MAIN_REFERENCE),
-        "duration_s": (_num(DURATION_BOUNDS[0], DURATION_BOUNDS[1]), SLEW_DURATION),
-    },
-    "limits": {
-        "motor_V": (_num(0.0, 1e6, lo_open=True), 10.0),
-        "pzt_V": (_list(_num(0.0, 1e6, lo_open=True), N_MODES, scalar_ok=True), [200.0] * N_MODES),
-    },
-    "cost": {
-        "w_settle": (_num(0.0, 1e9), 1.0),
-        "w_slew": (_num(0.0, 1e9), 0.0),
-        "w_track": (_num(0.0, 1e9), 0.01),
-        "w_vibration": (_num(0.0, 1e9), 1.0),
-        "w_voltage": (_num(0.0, 1e9), 100.0),
-        "w_effort": (_num(0.0, 1e9), 0.0),
-        "w_chatter": (_num(0.0, 1e9), 0.0),
-        "settle_tol": (_num(0.0, 0.5, lo_open=True), 0.01),
-        "settle_width": (_num(0.0, 100.0, lo_open=True), 1.0),
-        "vib_scale_mm": (_num(0.0, 1e4, lo_open=True), 1.0),
-        "voltage_margin": (_num(0.0, 0.5, hi_open=True), 0.01),
-    },
-    "tuner": {
-        "optimizer": (_choice(("adam", "lbfgs")), "adam"),
-        "iterations": (_num(0, 100000, integer=True), 150),
-        "learning_rate": (_num(0.0, 10.0, lo_open=True), 0.3),
-        "lr_decay": (_num(0.0, 1.0, lo_open=True), 0.97),
-        "free_lam": (_list(_boolean, _N_CH, scalar_ok=True), [True] * _N_CH),
-        "free_k": (_list(_boolean, _N_CH, scalar_ok=True), [True] * _N_CH),
-        "tune_eps": (_boolean, False),
-        "lam_min": (_num(0.0, 1e6, lo_open=True), 1e-3),
-        "lam_max": (_num(0.0, 1e9, lo_open=True), 1e9),
-        "k_span": (_num(1.0, 1e12, lo_open=True), 1e6),
-        "checkpoint_every": (_num(1, 100000, integer=True), 10),
-        "max_retries": (_num(0, 100, integer=True), 8),
-    },
-    "initial": {
-        "lam": (_list(_POS, _N_CH), [10.0] * _N_CH),
-        "k": (_list(_POS, _N_CH), [10.0, 0.1, 0.01]),
-        "eps": (_list(_POS, _N_CH), None),
-    },
-}
+
+def schema(n_modes: int = N_MODES, n_patches: int | None = None) -> dict[str, dict[str, tuple[Callable, Any]]]:
+    """Every key of every section but ``[plant]``: (check, default), list lengths for a rig of
+    ``n_modes`` flexible modes and ``n_patches`` PZT patches (default: one per mode)."""
+    n_patches = n_modes if n_patches is None else n_patches
+    n_ch = 1 + n_modes
+    paper = jf.SMCGains.paper(n_modes)
+    return {
+        "problem": {
+            "slew_deg": (_num(0.0, 180.0, lo_open=True), 45.0),
+            "modal_setpoints_mm": (_list(_num(-100.0, 100.0), n_modes), [0.0] * n_modes),
+            "t_final": (_num(0.0, 1e4, lo_open=True), 40.0),
+            "dt": (_num(0.0, 0.01, lo_open=True), 1e-3),
+            "switching": (_choice(jf.SWITCHING), "tanh"),
+            "saturate": (_boolean, False),
+            "eps_rule": (_choice(EPS_RULES), "rate"),
+            "eps_rate": (_num(0.0, 1e6, lo_open=True), 1000.0),
+            "eps_courant": (_num(0.0, 1.39, lo_open=True), 1.0),
+            "n_elements": (_num(4, jf.plant.MAX_ELEMENTS, integer=True), 40),
+            "controller": (_choice(STRUCTURES), MAIN_STRUCTURE),
+            "reference": (_choice(REFERENCES), MAIN_REFERENCE),
+            "duration_s": (_num(DURATION_BOUNDS[0], DURATION_BOUNDS[1]), SLEW_DURATION),
+        },
+        "limits": {
+            "motor_V": (_num(0.0, 1e6, lo_open=True), 10.0),
+            "pzt_V": (_list(_num(0.0, 1e6, lo_open=True), n_patches, scalar_ok=True), [200.0] * n_patches),
+        },
+        "cost": {
+            "w_settle": (_num(0.0, 1e9), 1.0),
+            "w_slew": (_num(0.0, 1e9), 0.0),
+            "w_track": (_num(0.0, 1e9), 0.01),
+            "w_vibration": (_num(0.0, 1e9), 1.0),
+            "w_voltage": (_num(0.0, 1e9), 100.0),
+            "w_effort": (_num(0.0, 1e9), 0.0),
+            "w_chatter": (_num(0.0, 1e9), 0.0),
+            "settle_tol": (_num(0.0, 0.5, lo_open=True), 0.01),
+            "settle_width": (_num(0.0, 100.0, lo_open=True), 1.0),
+            "vib_scale_mm": (_num(0.0, 1e4, lo_open=True), 1.0),
+            "voltage_margin": (_num(0.0, 0.5, hi_open=True), 0.01),
+        },
+        "tuner": {
+            "optimizer": (_choice(("adam", "lbfgs")), "adam"),
+            "iterations": (_num(0, 100000, integer=True), 150),
+            "learning_rate": (_num(0.0, 10.0, lo_open=True), 0.3),
+            "lr_decay": (_num(0.0, 1.0, lo_open=True), 0.97),
+            "free_lam": (_list(_boolean, n_ch, scalar_ok=True), [True] * n_ch),
+            "free_k": (_list(_boolean, n_ch, scalar_ok=True), [True] * n_ch),
+            "tune_eps": (_boolean, False),
+            "lam_min": (_num(0.0, 1e6, lo_open=True), 1e-3),
+            "lam_max": (_num(0.0, 1e9, lo_open=True), 1e9),
+            "k_span": (_num(1.0, 1e12, lo_open=True), 1e6),
+            "checkpoint_every": (_num(1, 100000, integer=True), 10),
+            "max_retries": (_num(0, 100, integer=True), 8),
+        },
+        "initial": {
+            "lam": (_list(_POS, n_ch), np.asarray(paper.lam, float).tolist()),
+            "k": (_list(_POS, n_ch), np.asarray(paper.k, float).tolist()),
+            "eps": (_list(_POS, n_ch), None),
+        },
+    }
+
+
+#: The keys of the default rig (two modes, two patches).
+SCHEMA = schema()
 
 
 def validate_config(raw: dict) -> dict:
-    """Check a parsed TOML document against ``SCHEMA``; return it with every default filled in."""
+    """Check a parsed TOML document; return it with every default filled in.
+
+    ``[plant]`` is read first (``jaxflex.Rig.from_table``; ``cfg["rig"]``): its modes and
+    patches set the lengths of the per-channel lists of the other sections (``schema``).
+    """
     if not isinstance(raw, dict):
         raise ValueError("config must be a TOML table")
-    out: dict[str, Any] = {}
     for section in raw:
-        if section not in SCHEMA:
-            raise ValueError(f"config: unknown section [{section}] (known: {', '.join(SCHEMA)})")
+        if section not in SECTIONS:
+            raise ValueError(f"config: unknown section [{section}] (known: {', '.join(SECTIONS)})")
         if not isinstance(raw[section], dict):
             raise ValueError(f"config: [{section}] must be a table, got {raw[section]!r}")
-    for section, keys in SCHEMA.items():
+    plant = raw.get("plant", {})
+    problem = raw.get("problem", {})
+    if "n_elements" in plant and "n_elements" in problem:
+        raise ValueError("config: give the number of beam elements once, as plant.n_elements (not problem.n_elements)")
+    if "n_elements" in problem:  # the older place of the key
+        check = _num(4, jf.plant.MAX_ELEMENTS, integer=True)
+        plant = {**plant, "n_elements": check("problem.n_elements", problem["n_elements"])}
+    try:
+        rig = jf.Rig.from_table(plant)
+    except ValueError as exc:
+        raise ValueError(f"config: {exc}") from None
+    out: dict[str, Any] = {"rig": rig, "given": {f"plant.{key}" for key in raw.get("plant", {})}}
+    for section, keys in schema(rig.n_modes, rig.n_patches).items():
         given = raw.get(section, {})
         for key in given:
             if key not in keys:
                 raise ValueError(f"config: unknown key {section}.{key} (known in [{section}]: {', '.join(keys)})")
         out[section] = {}
-        out.setdefault("given", set()).update(f"{section}.{key}" for key in given)
+        out["given"].update(f"{section}.{key}" for key in given)
         for key, (check, default) in keys.items():
             out[section][key] = check(f"{section}.{key}", given[key]) if key in given else default
+    out["problem"]["n_elements"] = rig.n_elements
     t = out["tuner"]
     if t["lam_min"] >= t["lam_max"]:
         raise ValueError(f"config: tuner.lam_min = {t['lam_min']:g} must be below tuner.lam_max = {t['lam_max']:g}")
@@ -187,6 +222,11 @@ def validate_config(raw: dict) -> dict:
         )
     if p["eps_rule"] == "fixed" and out["initial"]["eps"] is None:
         raise ValueError("config: problem.eps_rule = 'fixed' needs initial.eps")
+    if out["initial"]["eps"] is not None and p["eps_rule"] != "fixed":
+        raise ValueError(
+            f"config: initial.eps is used only with problem.eps_rule = 'fixed' (here {p['eps_rule']!r}, where "
+            "eps follows from k): set problem.eps_rule = 'fixed' or remove initial.eps"
+        )
     return out
 
 
@@ -233,11 +273,12 @@ def problem_from_config(cfg: dict, structure: str | None = None, reference: str 
     reference = p["reference"] if reference is None else reference
     if not is_paper_job(structure, reference):
         return _slew_problem_from_config(cfg, structure, reference)
+    _check_start_in_bounds(cfg)
     weights = CostWeights(**{name: c[key] for key, name in _WEIGHT_KEYS.items()}, vib_scale_m=c["vib_scale_mm"] * 1e-3)
     problem = default_problem(
         slew_deg=p["slew_deg"],
         modal_setpoints_m=[x * 1e-3 for x in p["modal_setpoints_mm"]],
-        n_elements=p["n_elements"],
+        model=config_model(cfg),
         controller=structure,
         t_final=p["t_final"],
         dt=p["dt"],
@@ -255,6 +296,29 @@ def problem_from_config(cfg: dict, structure: str | None = None, reference: str 
     return problem
 
 
+def config_model(cfg: dict) -> jf.Model:
+    """The nominal model of a validated config's rig (``[plant]``), built once per config."""
+    if "model" not in cfg:
+        cfg["model"] = cfg["rig"].model()
+    return cfg["model"]
+
+
+def _check_start_in_bounds(cfg: dict) -> None:
+    """The paper job's starting λ must lie within the tuner's bounds (else it would start clipped)."""
+    t, lam = cfg["tuner"], cfg["initial"]["lam"]
+    if any(not t["lam_min"] <= v <= t["lam_max"] for v in lam):
+        where = "initial.lam" if "initial.lam" in cfg.get("given", ()) else "the starting lambda (the paper's)"
+        raise ValueError(
+            f"config: {where} = {lam} lies outside [tuner.lam_min, tuner.lam_max] = "
+            f"[{t['lam_min']:g}, {t['lam_max']:g}]: the tuner would start from clipped gains; "
+            "widen the bounds or set initial.lam inside them"
+        )
+
+
+#: Tuner keys of the paper job's gain space (``tuning.gain_space``), refused for a slew job.
+_PAPER_TUNER_KEYS = tuple(f"tuner.{k}" for k in ("free_lam", "free_k", "tune_eps", "lam_min", "lam_max", "k_span"))
+
+
 def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> TuningProblem:
     p, c, lim = cfg["problem"], cfg["cost"], cfg["limits"]
     given = cfg.get("given", set())
@@ -263,6 +327,12 @@ def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> Tuni
         raise ValueError(
             f"config: {', '.join(initial)} sets the paper job's starting gains; the {structure} controller on a "
             f"{reference} reference starts from its own (tuning.structures.starting_gains): remove [initial]"
+        )
+    paper_only = sorted(k for k in given if k in _PAPER_TUNER_KEYS)
+    if paper_only:
+        raise ValueError(
+            f"config: {', '.join(paper_only)} bound the paper job's gain space; the {structure} controller on a "
+            f"{reference} reference searches its own (tuning.structures.structure_space): remove them"
         )
     if any(float(v) != 0.0 for v in p["modal_setpoints_mm"]):
         raise ValueError("config: problem.modal_setpoints_mm must be zero for a slew job (the slew ends at rest)")
@@ -278,7 +348,7 @@ def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> Tuni
         slew_deg=p["slew_deg"],
         duration_s=p["duration_s"],
         switching=p["switching"],
-        n_elements=p["n_elements"],
+        model=config_model(cfg),
         u_limit=tuple([lim["motor_V"], *lim["pzt_V"]]),
         weights=weights,
         spec=jf.Spec(settle_tol=c["settle_tol"]),

@@ -112,11 +112,19 @@ def _fields(controller: Any) -> dict[str, Any]:
     return {_key(path): np.asarray(leaf) for path, leaf in jax.tree_util.tree_flatten_with_path(controller)[0]}
 
 
-def controller_record(problem: Any, controller: Any = None, reference: Any = None, **extra: Any) -> dict[str, Any]:
-    """The ``controller.json`` document of a controller and reference on ``problem``'s model."""
+def controller_record(
+    problem: Any, controller: Any = None, reference: Any = None, *, rig: jf.Rig | None = None, **extra: Any
+) -> dict[str, Any]:
+    """The ``controller.json`` document of a controller and reference on ``problem``'s model.
+
+    ``rig``: the rig the model was built from (its ``[plant]`` table is recorded as ``plant``,
+    so that ``jaxflex montecarlo --controller`` samples around it); checked against the model.
+    """
     controller = problem.controller if controller is None else controller
     reference = problem.reference if reference is None else reference
     model = problem.model
+    if rig is not None:
+        _check_rig(rig, model)
     name = structure_of(controller)
     gains = getattr(controller, "gains", None)
     record = {
@@ -146,17 +154,30 @@ def controller_record(problem: Any, controller: Any = None, reference: Any = Non
             # The nominal model itself (jf.Model's arrays), so that reading the file back needs no parameters.
             "arrays": {f.name: np.asarray(getattr(model, f.name), float).tolist() for f in dataclasses.fields(model)},
         },
+        "plant": None if rig is None else rig.to_table(),
         "fields": _listify(_fields(controller)),
         **extra,
     }
     return record
 
 
+def _check_rig(rig: jf.Rig, model: jf.Model) -> None:
+    built = rig.model()
+    if built.n_modes != model.n_modes or not np.allclose(np.asarray(built.A), np.asarray(model.A), rtol=1e-9, atol=0):
+        raise ValueError("rig: the model was not built from this rig (jf.Rig.model())")
+
+
 def write_controller(
-    path: str | pathlib.Path, problem: Any, controller: Any = None, reference: Any = None, **extra
+    path: str | pathlib.Path,
+    problem: Any,
+    controller: Any = None,
+    reference: Any = None,
+    *,
+    rig: jf.Rig | None = None,
+    **extra: Any,
 ) -> None:
-    """Write ``controller.json`` atomically."""
-    jf.io.atomic_write_json(path, controller_record(problem, controller, reference, **extra))
+    """Write ``controller.json`` atomically (``rig``: see ``controller_record``)."""
+    jf.io.atomic_write_json(path, controller_record(problem, controller, reference, rig=rig, **extra))
 
 
 def _reference_from(report: dict, model: jf.Model) -> jf.Reference:
@@ -175,7 +196,8 @@ def _reference_from(report: dict, model: jf.Model) -> jf.Reference:
 
 @dataclasses.dataclass(frozen=True)
 class LoadedController:
-    """What ``read_controller`` returns: the controller, its reference, the nominal model and
+    """What ``read_controller`` returns: the controller, its reference, the nominal model, the
+    rig it was built from (``None`` in a file written without one: the default preset) and
     the run settings of the file (``dt``, ``t_final``, ``u_limit_V``, ``saturate``)."""
 
     controller: Any
@@ -187,6 +209,7 @@ class LoadedController:
     u_limit_V: tuple[float, ...]
     saturate: bool
     record: dict
+    rig: jf.Rig | None = None
 
 
 def read_controller(path: str | pathlib.Path) -> LoadedController:
@@ -228,6 +251,13 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
             new.append(value)
         controller = jax.tree_util.tree_unflatten(treedef, new)
         reference = _reference_from(record["reference"], model)
+        plant = record.get("plant")
+        rig = None if plant is None else jf.Rig.from_table(plant)
+        if rig is not None:
+            try:
+                _check_rig(rig, model)
+            except ValueError:
+                raise ValueError("plant and model.arrays disagree (the model was not built from the plant)") from None
         loaded = LoadedController(
             controller=controller,
             reference=reference,
@@ -238,6 +268,7 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
             u_limit_V=tuple(float(v) for v in record["u_limit_V"]),
             saturate=bool(record.get("saturate", False)),
             record=record,
+            rig=rig,
         )
     except KeyError as exc:
         raise ValueError(f"--controller {path}: missing key {exc}") from None
@@ -264,8 +295,25 @@ def simulate_loaded(loaded: LoadedController, *, plant: jf.Model | None = None) 
 def _run_simulate(args: Any) -> int:
     from .report import plot_trajectory
 
+    cfg = None
+    if args.config is not None:
+        from .config import load_config
+
+        cfg = load_config(args.config)
     loaded = read_controller(args.controller)
     out = pathlib.Path(args.out)
+    plant, on = None, "its nominal plant"
+    if cfg is not None:
+        from .config import config_model
+
+        note_unused_sections(cfg, "simulate", args.config)
+        plant = config_model(cfg)
+        if plant.n_modes != loaded.model.n_modes or plant.n_inputs != loaded.model.n_inputs:
+            raise ValueError(
+                f"--config {args.config}: its rig has {plant.n_modes} modes and {plant.n_inputs - 1} patches, the "
+                f"controller of {args.controller} was built for {loaded.model.n_modes} and {loaded.model.n_inputs - 1}"
+            )
+        on = f"the rig of {args.config}"
     if args.t_final is not None:
         ratio = args.t_final / loaded.dt
         if not (args.t_final > 0 and abs(ratio - round(ratio)) <= 1e-9 * ratio):
@@ -273,9 +321,9 @@ def _run_simulate(args: Any) -> int:
         loaded = dataclasses.replace(loaded, t_final=float(args.t_final))
     print(
         f"jaxflex simulate: {loaded.structure} controller from {args.controller}, {loaded.record['reference']['kind']} "
-        f"reference, horizon {loaded.t_final:g} s, dt {loaded.dt:g} s"
+        f"reference, horizon {loaded.t_final:g} s, dt {loaded.dt:g} s, on {on}"
     )
-    traj = simulate_loaded(loaded)
+    traj = simulate_loaded(loaded, plant=plant)
     spec = jf.Spec().resolved(np.asarray(loaded.u_limit_V), loaded.t_final)
     m = jax.device_get(jf.trajectory_metrics(traj, spec.settle_tol, tip_tol_m=spec.recorder_tip_tol_m))
     slew_t = float(m.slew_time_s)
@@ -299,15 +347,52 @@ def _run_simulate(args: Any) -> int:
         cols["u_motor_V" if i == 0 else f"u_pzt{i}_V"] = np.asarray(traj.u[:, i])
     with jf.io.atomic_open(out / "trajectory.npz", "wb") as fh:
         np.savez(fh, t=t, x=np.asarray(traj.x), y=np.asarray(traj.y), r=np.asarray(traj.r), u=np.asarray(traj.u))
-    plot_trajectory({loaded.structure: traj}, out / "response.png", loaded.u_limit_V, float(loaded.model.length))
+    plant = loaded.model if plant is None else plant
+    plot_trajectory({loaded.structure: traj}, out / "response.png", loaded.u_limit_V, float(plant.length))
+    closed = closed_loop_bode({loaded.structure: loaded.controller}, plant, out / "closed_loop_bode.png")
+    summary["closed_loop"] = closed
     jf.io.atomic_write_json(out / "summary.json", summary)
     done = "not done" if summary["slew_time_s"] is None else f"{summary['slew_time_s']:.3f} s"
     print(
         f"slew time {done}, peak |u| {np.round(summary['peak_voltage_V'], 2).tolist()} V, "
         f"peak |tip| {summary['max_tip_m'] * 1e3:.3g} mm, {'passes' if summary['passed'] else 'FAILS'} the spec"
     )
-    print(f"wrote {out}/summary.json, trajectory.npz, response.png")
+    print(f"wrote {out}/summary.json, trajectory.npz, response.png, closed_loop_bode.png")
     return 0
+
+
+def note_unused_sections(cfg: dict, command: str, path: Any) -> None:
+    """Say on stderr which given config tables ``command`` does not read (it reads ``[plant]``)."""
+    import sys
+
+    unused = sorted({k.split(".")[0] for k in cfg.get("given", ()) if not k.startswith("plant.")})
+    if unused:
+        tables = ", ".join(f"[{t}]" for t in unused)
+        print(f"jaxflex {command}: note: reads only [plant] from {path}; {tables} not used", file=sys.stderr)
+
+
+def closed_loop_bode(controllers: dict[str, Any], plant: jf.Model, path: pathlib.Path) -> dict[str, Any]:
+    """Bode plot of each controller's closed loop on ``plant`` from the joint reference to the
+    joint and the tip (``jf.closed_loop_statespace``: exact for a law linear in the state, the
+    linearisation at zero error for a SMC); returns the closed-loop poles and bandwidth."""
+    systems, report = {}, {}
+    for name, ctrl in controllers.items():
+        linear = isinstance(ctrl, jf.LQR)
+        ss = jf.closed_loop_statespace(plant, ctrl)
+        label = name if linear else f"{name} (linearised at e = 0)"
+        systems[label] = ss
+        h = np.abs(jf.frequency_response(ss, omega := jf.plots.default_frequencies(ss))[0, 0])
+        below = np.nonzero(h < h[0] / np.sqrt(2.0))[0]  # -3 dB from the low-frequency gain
+        poles = ss.poles
+        report[name] = {
+            "linearised": not linear,
+            "poles_real_max_per_s": float(np.max(poles.real)),
+            "bandwidth_joint_rad_s": float(omega[below[0]]) if below.size else None,
+        }
+    first = next(iter(systems.values()))
+    jf.plots.plot_bode(systems, path, inputs=(0,), outputs=(0, first.C.shape[0] - 1),
+                       title="closed loop: joint reference r_joint [m] to joint and tip [m]")  # fmt: skip
+    return report
 
 
 def register(subparsers) -> None:
@@ -316,4 +401,7 @@ def register(subparsers) -> None:
     p.add_argument("--controller", required=True, help="controller.json written by jaxflex tune or compare")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--t-final", type=float, help="horizon [s] (default: the file's)")
+    p.add_argument(
+        "--config", help="TOML file whose [plant] is the plant to run the controller on (default: its nominal plant)"
+    )
     p.set_defaults(func=_run_simulate)

@@ -31,7 +31,7 @@ def format_table(columns: dict[str, dict], limits: Any) -> str:
         rows.append(
             (f"peak {label} [V] (limit {limits[i]:g})", [f"{c['peak_voltage_V'][i]:.4g}" for c in columns.values()])
         )
-    rows.append(("settle time [s]", [_fmt_settle(c["settle_time_s"]) for c in columns.values()]))
+    rows.append(("settle time [s] (joint vs r(t), 1 %)", [_fmt_settle(c["settle_time_s"]) for c in columns.values()]))
     if all("slew_time_s" in c for c in columns.values()):
         rows.append(("slew time [s] (tip < 0.1 mm)", [_fmt_settle(c["slew_time_s"]) for c in columns.values()]))
         rows.append(("peak tip [mm]", [f"{c['max_tip_m'] * 1e3:.3g}" for c in columns.values()]))

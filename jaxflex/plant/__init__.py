@@ -4,10 +4,14 @@
 ``LinkParams`` (SI units, a pytree) -> ``build_model`` (Hermite beam elements, clamped-free
 modes, the modal mass, stiffness, damping and PZT force matrices) -> ``Model`` (A, B, C of
 x = [theta, a, theta', a'], u = [u_m, u_p^1, ...], y = [L theta, phi_i(L) a_i]).
+``Rig`` holds the parameters with the discretisation and reads and writes the ``[plant]``
+table of a TOML file.
 """
 
 from ._model import Model as Model
 from ._model import build_model as build_model
 from ._params import LinkParams as LinkParams
+from ._rig import MAX_ELEMENTS as MAX_ELEMENTS
+from ._rig import Rig as Rig
 
-__all__ = ["LinkParams", "Model", "build_model"]
+__all__ = ["MAX_ELEMENTS", "LinkParams", "Model", "Rig", "build_model"]

@@ -181,8 +181,43 @@ class LinkParams:
         check_finite("LinkParams.r_e", r_e)
         if np.any(r_s < 0) or np.any(r_e > L):
             raise ValueError(
-                f"every PZT patch must lie on the beam, 0 <= r_s < r_e <= L = {fmt(self.L)} m; "
+                "LinkParams.r_s, LinkParams.r_e: every PZT patch must lie on the beam, "
+                f"0 <= r_s < r_e <= L = {fmt(self.L)} m; "
                 f"got r_s = {fmt(r_s)}, r_e = {fmt(r_e)}"
             )
         if np.any(r_e <= r_s):
-            raise ValueError(f"every PZT patch needs r_e > r_s; got r_s = {fmt(r_s)}, r_e = {fmt(r_e)}")
+            raise ValueError(
+                "LinkParams.r_s, LinkParams.r_e: every PZT patch needs r_e > r_s; "
+                f"got r_s = {fmt(r_s)}, r_e = {fmt(r_e)}"
+            )
+        # Two patches on the same face cannot share a stretch of the beam (opposite faces can).
+        sgn = np.broadcast_to(sgn, r_s.shape)
+        overlap = (
+            (np.minimum(r_e[..., :, None], r_e[..., None, :]) > np.maximum(r_s[..., :, None], r_s[..., None, :]))
+            & (sgn[..., :, None] == sgn[..., None, :])
+            & ~np.eye(n_p, dtype=bool)
+        )
+        if np.any(overlap):
+            i, j = np.argwhere(overlap)[0][-2:]
+            raise ValueError(
+                f"LinkParams.r_s, LinkParams.r_e: PZT patches {i + 1} and {j + 1} overlap on the same face (sgn_zc): "
+                f"patch {i + 1} spans "
+                f"{fmt(r_s[..., i].ravel()[0])}-{fmt(r_e[..., i].ravel()[0])} m, patch {j + 1} "
+                f"{fmt(r_s[..., j].ravel()[0])}-{fmt(r_e[..., j].ravel()[0])} m"
+            )
+
+    @classmethod
+    def from_toml(cls, path: Any) -> LinkParams:
+        """The parameters of the ``[plant]`` table of a TOML file (``jaxflex.Rig.from_toml``,
+        which also reads its ``n_elements`` and ``pzt_cross_stiffness``; README, "Modelling
+        your own rig"). Keys left out keep the default preset's values."""
+        from ._rig import Rig
+
+        return Rig.from_toml(path).params
+
+    def to_toml(self, path: Any = None, *, n_elements: int = 40) -> str:
+        """The ``[plant]`` table of these parameters as commented TOML (written atomically to
+        ``path`` when given); ``LinkParams.from_toml`` reads it back exactly."""
+        from ._rig import Rig
+
+        return Rig(self, n_elements).to_toml(path)

@@ -44,6 +44,13 @@ def register(subparsers) -> None:
         default=None,
         help="controller.json of `jaxflex tune`: its controller, reference, dt, horizon and limits (not with --gains)",
     )
+    p.add_argument(
+        "--config",
+        type=pathlib.Path,
+        default=None,
+        help="TOML file whose [plant] is the nominal rig the plants spread around (not with --controller, "
+        "whose file carries its rig); default: the paper's rig",
+    )
     p.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
     p.add_argument(
         "--t-final", type=float, default=None, help="horizon [s] (default: the controller file's, else 40 s)"
@@ -189,6 +196,18 @@ def run(args: argparse.Namespace) -> int:
         overrides["t_final"] = args.t_final
     if args.dt is not None:
         overrides["dt"] = args.dt
+    rig = None
+    if args.config is not None:
+        if args.controller is not None:
+            raise ValueError(
+                "give --config or --controller, not both: the controller file carries the plant it was designed on"
+            )
+        from ..config import load_config
+        from ..export import note_unused_sections
+
+        cfg = load_config(args.config)
+        note_unused_sections(cfg, "montecarlo", args.config)
+        rig = cfg["rig"]
     if args.controller is not None:
         if args.gains is not None:
             raise ValueError("give --controller or --gains, not both")
@@ -206,8 +225,11 @@ def run(args: argparse.Namespace) -> int:
             saturate=bool(args.saturate) or loaded.saturate,
         )
         source = str(args.controller)
+        # The nominal plant the samples spread around: the file's rig (older files: the default preset).
+        rig = loaded.rig or jf.Rig.paper(loaded.model.n_modes, int(loaded.record["model"]["n_elements"]))
     else:
-        problem = default_problem(**overrides)
+        rig = rig or jf.Rig.paper()
+        problem = default_problem(model=rig.model(), **overrides)
         gains, source = load_gains(args.gains, problem.n_channels)
         # The paper's controller on the nominal model, with the gains under test.
         problem = problem.replace(controller=jf.DecoupledSMC.build(problem.model, gains, problem.switching))
@@ -225,11 +247,13 @@ def run(args: argparse.Namespace) -> int:
         screen_sources(uncertainty, what="--screen")  # refuse before the study runs
     tip_tol = None if args.tip_tol_mm == 0 else args.tip_tol_mm * 1e-3
     spec = jf.Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3, tip_tol_m=tip_tol)
-    samples = sample(jax.random.key(args.seed), args.samples, uncertainty)
+    samples = sample(jax.random.key(args.seed), args.samples, uncertainty, rig.params)
     result = monte_carlo(
         problem.controller,
         samples,
         problem,
+        nominal_params=rig.params,
+        pzt_cross_stiffness=rig.pzt_cross_stiffness,
         uncertainty=uncertainty,
         spec=spec,
         batch_size=args.batch_size,
@@ -239,6 +263,7 @@ def run(args: argparse.Namespace) -> int:
     summary = dict(result.summary)
     p50, p95 = slew_time_percentiles(result.per_sample)
     summary.update(slew_time_p50_s=p50, slew_time_p95_s=p95)
+    summary.update(plant=rig.to_table(), plant_source=str(args.config or args.controller or "default preset"))
     summary.update(seed=args.seed, gains_source=source, devices=[str(d) for d in jax.devices()[: summary["n_devices"]]])
     out = pathlib.Path(args.out)
     jf.io.atomic_write_json(out / "summary.json", summary)
@@ -248,6 +273,7 @@ def run(args: argparse.Namespace) -> int:
     _print_report(summary)
     if args.screen is not None:
         table = screen(problem.controller, jax.random.key(args.seed), args.screen, problem, uncertainty, spec=spec,
+                       nominal_params=rig.params, pzt_cross_stiffness=rig.pzt_cross_stiffness,
                        batch_size=args.batch_size, engine=args.engine, progress=not args.no_progress)  # fmt: skip
         table.update(seed=args.seed, gains=summary["gains"], spec=summary["spec"], saturate=bool(problem.saturate))
         jf.io.atomic_write_json(out / "screen.json", table)

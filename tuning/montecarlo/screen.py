@@ -47,7 +47,8 @@ def screen(
         uncertainty: the full distribution (default ``Uncertainty()``); its noise,
             disturbance and initial deflection are kept in every row.
         progress: one progress bar over the rows (on stderr or the given stream).
-        **kwargs: passed to ``monte_carlo`` (spec, batch_size, devices, ...).
+        **kwargs: passed to ``monte_carlo`` (spec, batch_size, devices, nominal_params (the
+            samples spread around it), ...).
 
     Returns:
         ``{"rows": [...], "all": {...}, "n": n}``; each row holds ``source``, ``spread``,
@@ -65,7 +66,8 @@ def screen(
         bar = jf.io.Progress(len(sources) + 1, "screen", stream=None if progress is True else progress)
 
     def row(source: str, spread: float | None, unc: Uncertainty) -> dict[str, Any]:
-        res = monte_carlo(controller, sample(key, n, unc), problem, uncertainty=unc, progress=False, **kwargs)
+        samples = sample(key, n, unc, kwargs.get("nominal_params"))
+        res = monte_carlo(controller, samples, problem, uncertainty=unc, progress=False, **kwargs)
         f = res.summary["failures"]
         gain = res.summary["stats"]["input_gain_error"]
         out = {
