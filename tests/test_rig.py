@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import jaxflex as jf
-from tuning.export import read_controller
 from jaxflex import cli
-from tuning.config import load_config, problem_from_config, validate_config
+from tuning.config import problem_from_config, validate_config
+from tuning.export import read_controller
 
 EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
 # beta_i L of a clamped-free Euler–Bernoulli beam (cos(bL) cosh(bL) = -1).
@@ -146,7 +146,7 @@ def test_config_plant_sets_the_model_and_the_list_lengths():
     assert three["limits"]["pzt_V"] == [100.0, 100.0, 50.0]
     with pytest.raises(ValueError, match=r"limits.pzt_V must be a list of 3 values"):
         validate_config({"plant": {"n_modes": 3}, "limits": {"pzt_V": [100.0, 100.0]}})
-    with pytest.raises(ValueError, match="config: plant.L must be > 0"):
+    with pytest.raises(ValueError, match=r"config: plant\.L must be > 0"):
         validate_config({"plant": {"L": -1.0}})
     with pytest.raises(ValueError, match="give the number of beam elements once"):
         validate_config({"plant": {"n_elements": 30}, "problem": {"n_elements": 30}})
@@ -156,12 +156,12 @@ def test_config_plant_sets_the_model_and_the_list_lengths():
 def test_config_refuses_settings_it_would_ignore():
     """initial.eps without eps_rule = 'fixed'; a starting lambda the bounds would clip; the paper
     job's gain-space bounds on a slew job."""
-    with pytest.raises(ValueError, match="initial.eps is used only with problem.eps_rule = 'fixed'"):
+    with pytest.raises(ValueError, match=r"initial\.eps is used only with problem\.eps_rule = 'fixed'"):
         validate_config({"initial": {"eps": [0.01, 1e-4, 1e-5]}})
     cfg = validate_config({"tuner": {"lam_min": 100.0}})
     with pytest.raises(ValueError, match=r"lies outside \[tuner.lam_min, tuner.lam_max\] = \[100, 1e\+09\]"):
         problem_from_config(cfg, "decoupled", "step")
-    with pytest.raises(ValueError, match="tuner.lam_min bound the paper job's gain space"):
+    with pytest.raises(ValueError, match=r"tuner\.lam_min bound the paper job's gain space"):
         problem_from_config(cfg, "collocated", "quintic")
     fixed = validate_config({"problem": {"eps_rule": "fixed"}, "initial": {"eps": [0.01, 1e-4, 1e-5]}})
     gains = problem_from_config(fixed, "decoupled", "step").controller.gains
