@@ -107,3 +107,39 @@ def test_four_devices_give_the_single_device_numbers():
         assert sh["named"] and sh["n_devices"] == 4, sh
         assert sh["shard_rows"] == [2, 2, 2, 2], sh
         assert "samples" in sh["spec"], sh
+
+
+def _montecarlo_cli(out: pathlib.Path, forced: int, host_devices: int | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={forced}"  # no scheduler workaround
+    # 15 samples and the nominal plant, --batch-size 4: batches of 4 per device on 1 and on 4
+    # devices, hence the same per-device program.
+    argv = "-m jaxflex.cli montecarlo --samples 15 --seed 0 --t-final 0.5 --batch-size 4".split()
+    if host_devices is not None:
+        argv += ["--host-devices", str(host_devices)]
+    root = pathlib.Path(__file__).resolve().parent.parent
+    return subprocess.run(
+        [sys.executable, *argv, "--out", str(out), "--no-progress"],
+        env=env, cwd=root, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+
+
+def test_forced_four_device_montecarlo_command_finishes_and_equals_one_device(tmp_path):
+    """The README's command with 4 forced host devices, and with --host-devices 4: on jax 0.10
+    it used to hang in the sharded FEM build; it must finish on 4 devices with the
+    single-device numbers, bit for bit."""
+    import numpy as np
+
+    runs = {}
+    for name, forced, host in (("one", 1, None), ("forced", 4, None), ("option", 1, 4)):
+        proc = _montecarlo_cli(tmp_path / name, forced, host)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert "note:" not in proc.stderr, proc.stderr  # --host-devices took effect
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        assert summary["n_devices"] == (1 if name == "one" else 4)
+        with np.load(tmp_path / name / "samples.npz") as z:
+            runs[name] = {k: z[k] for k in z.files}
+    for name in ("forced", "option"):
+        assert runs["one"].keys() == runs[name].keys()
+        for k in runs["one"]:
+            assert np.array_equal(runs["one"][k], runs[name][k], equal_nan=True), (name, k)

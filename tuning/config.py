@@ -166,10 +166,6 @@ def schema(n_modes: int = N_MODES, n_patches: int | None = None) -> dict[str, di
     }
 
 
-#: The keys of the default rig (two modes, two patches).
-SCHEMA = schema()
-
-
 def validate_config(raw: dict) -> dict:
     """Check a parsed TOML document; return it with every default filled in.
 

@@ -1,8 +1,9 @@
 """The batch runner: one controller on a batch of sampled plants, jitted and sharded over devices.
 
 Every sample's plant is built from its own ``LinkParams`` by ``jf.build_model`` inside
-``vmap`` (one FEM eigenproblem per sample) and closed with the controller through the one
-integrator, ``jf.simulate``:
+``vmap`` (one FEM eigenproblem per sample), each device's share on that device in a program
+of its own, and then closed with the controller through the one integrator, ``jf.simulate``,
+in one program sharded over the devices:
 
 * ``"stream"``: ``record=jf.RunningMetrics(tol, explode_m)``, the metrics kept in the scan
   carry (memory independent of the horizon, resolution ``dt``);
@@ -13,6 +14,10 @@ Both get the sample's initial tip deflection (``x0``), its constant joint torque
 (``disturbance=[tau, 0, ...]``) and its sensor noise (``jf.SensorNoise``). The sample axis
 is split over a ``Mesh`` with ``shard_map`` (even on one device, so that every device count
 runs the same per-device program and the numbers agree to the last bit).
+
+The plants are not built inside the sharded program: on jax 0.10's CPU runtime, with several
+host devices, a ``shard_map`` program that holds both the FEM eigenproblem and the closed-loop
+scan never returns (README, Monte Carlo robustness, "Several CPU devices on jax 0.10").
 """
 
 from __future__ import annotations
@@ -122,9 +127,13 @@ def items_of(samples: Samples, nominal: jf.LinkParams | None = None) -> Items:
     return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), items, nom)
 
 
-def run_one(cfg: BatchConfig, shared: Shared, item: Items) -> tuple[jf.Metrics, jax.Array]:
-    """(``jf.Metrics``, input-gain error) of one sample (pure JAX)."""
-    plant = jf.build_model(item.params, cfg.n_elements, cfg.n_modes, pzt_cross_stiffness=cfg.cross)
+def build_plant(cfg: BatchConfig, params: jf.LinkParams) -> jf.Model:
+    """The model of one sample's parameters (pure JAX)."""
+    return jf.build_model(params, cfg.n_elements, cfg.n_modes, pzt_cross_stiffness=cfg.cross)
+
+
+def run_one(cfg: BatchConfig, shared: Shared, plant: jf.Model, item: Items) -> tuple[jf.Metrics, jax.Array]:
+    """(``jf.Metrics``, input-gain error) of one sample on its plant (pure JAX)."""
     dtype = plant.M.dtype
     n_q = 1 + cfg.n_modes
     # An initial tip deflection in the first mode: phi_1(L) a_1 = tip.
@@ -158,13 +167,19 @@ def run_one(cfg: BatchConfig, shared: Shared, item: Items) -> tuple[jf.Metrics, 
 
 @functools.lru_cache(maxsize=32)
 def batch_fn(devices: tuple, cfg: BatchConfig):
-    """A jitted function of (shared, items) -> (metrics, input-gain errors), sharded over ``devices``."""
-    batched = jax.vmap(functools.partial(run_one, cfg), in_axes=(None, 0))
+    """A jitted function of (shared, plants, items) -> (metrics, input-gain errors), sharded over ``devices``."""
+    batched = jax.vmap(functools.partial(run_one, cfg), in_axes=(None, 0, 0))
     # shard_map even on one device: every device count then runs the same per-device
     # program, so the numbers agree to the last bit, not just to round-off.
     mesh = Mesh(np.array(devices), (AXIS,))
-    sharded = jax.shard_map(batched, mesh=mesh, in_specs=(P(), P(AXIS)), out_specs=P(AXIS), check_vma=False)
+    sharded = jax.shard_map(batched, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS)), out_specs=P(AXIS), check_vma=False)
     return jax.jit(sharded), mesh
+
+
+@functools.lru_cache(maxsize=32)
+def plants_fn(cfg: BatchConfig):
+    """A jitted ``vmap`` of ``build_plant`` (run on one device at a time, a program of its own)."""
+    return jax.jit(jax.vmap(functools.partial(build_plant, cfg)))
 
 
 def resolve_devices(devices: int | Sequence[Any] | None) -> tuple:
@@ -185,6 +200,24 @@ def resolve_devices(devices: int | Sequence[Any] | None) -> tuple:
     return devs
 
 
+def _build_sharded(cfg: BatchConfig, params: jf.LinkParams, devices: tuple, sharding: NamedSharding) -> jf.Model:
+    """The plants of ``params``, each device's share built on that device by the same program
+    (``plants_fn``: the same per-device shape, hence bit-identical plants for any device count),
+    assembled into arrays sharded like the items."""
+    k = len(jax.tree_util.tree_leaves(params)[0]) // len(devices)
+    build = plants_fn(cfg)
+    parts = [
+        build(jax.device_put(jax.tree_util.tree_map(lambda a, i=i: a[i * k : (i + 1) * k], params), d))
+        for i, d in enumerate(devices)
+    ]
+
+    def assemble(*shards):
+        shape = (k * len(devices), *shards[0].shape[1:])
+        return jax.make_array_from_single_device_arrays(shape, sharding, list(shards))
+
+    return jax.tree_util.tree_map(assemble, *parts)
+
+
 def run_batch(cfg: BatchConfig, shared: Shared, items: Items, devices: tuple) -> tuple[jf.Metrics, jax.Array]:
     """Metrics and input-gain errors of one batch; with several devices the outputs are sharded over them.
 
@@ -194,6 +227,8 @@ def run_batch(cfg: BatchConfig, shared: Shared, items: Items, devices: tuple) ->
     n = len(items)
     if n % len(devices):
         raise ValueError(f"a batch of {n} samples cannot be split evenly over {len(devices)} devices")
-    items = jax.device_put(items, NamedSharding(mesh, P(AXIS)))
+    sharding = NamedSharding(mesh, P(AXIS))
+    plants = _build_sharded(cfg, items.params, devices, sharding)
+    items = jax.device_put(items, sharding)
     shared = jax.device_put(shared, NamedSharding(mesh, P()))
-    return fn(shared, items)
+    return fn(shared, plants, items)

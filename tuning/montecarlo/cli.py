@@ -77,7 +77,7 @@ def register(subparsers) -> None:
         "--host-devices",
         type=positive_int,
         default=None,
-        help="on a CPU, split it into this many JAX devices (default 1; more can deadlock XLA 0.10's CPU runtime)",
+        help="on a CPU, split it into this many JAX devices (default 1; the same numbers on any count)",
     )
     p.add_argument(
         "--screen",
