@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxflex as jf
+from tuning.argtypes import positive_int
 
 AGREEMENT_RTOL = 1e-6
 """Largest relative disagreement on the final state accepted between implementations of a row."""
@@ -1126,6 +1127,8 @@ def _configure_cpu_devices(n: int) -> str | None:
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except Exception as exc:  # the backend already started in this process
+        if jax.device_count() == n:
+            return None
         return f"could not set {n} CPU devices ({exc}); using {jax.device_count()}"
     if jax.device_count() != n:
         return f"asked for {n} CPU devices, JAX sees {jax.device_count()}"
@@ -1308,7 +1311,7 @@ def _load_results(path: str | os.PathLike) -> dict[str, Any]:
 
 def _run_cli(args: argparse.Namespace) -> int:
     old = _load_results(args.compare) if args.compare else None  # before the long run
-    note = _configure_cpu_devices(args.cpu_devices) if args.cpu_devices else None
+    note = _configure_cpu_devices(args.cpu_devices)  # 0 is refused by the option's type
     if note:
         print(f"bench: {note}", file=sys.stderr)
     sizes = Sizes.quick() if args.quick else Sizes.full()
@@ -1349,7 +1352,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--cpu-devices",
-        type=int,
+        type=positive_int,
         default=os.cpu_count() or 1,
         help="CPU devices JAX splits a batch over (default: the core count; 1 = one device)",
     )

@@ -27,12 +27,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._recorders import Recorder, Store
-from ._validation import check_positive, check_shape, fmt, is_concrete
+from ._validation import check_model_finite, check_positive, check_shape, fmt, is_concrete
 from .plant import Model
 from .references import Reference, Setpoint, as_reference
 
 RK4_STABILITY_LIMIT = 2.78
 """Largest dt * |mu| jaxflex accepts (RK4's real-axis stability boundary is 2.785)."""
+MAX_STEPS = 2**31 - 1
+"""Most RK4 steps of one run (t_final / dt): the step index is an int32."""
 
 
 @jax.tree_util.register_dataclass
@@ -156,11 +158,26 @@ def closed_loop_jacobian(plant: Model, controller: Any) -> jax.Array:
     (sigma'(0) = 1 for ``tanh``, ``sat`` and ``smooth``: each channel adds the rate k/eps);
     ``sign`` has no finite slope and contributes nothing.
     """
+    _check_loop(plant, controller)
     return _jacobian(plant, controller)
+
+
+def _check_loop(plant: Any, controller: Any, batch: bool = False) -> None:
+    """The checks ``simulate`` makes of a plant and a controller, for the step-size helpers:
+    the types, the controller's own ``validate`` (gains of the wrong shape, an unknown
+    switching) and a finite plant, so that none of them ends in a broadcasting error."""
+    if not isinstance(plant, Model):
+        raise TypeError(f"plant must be a jaxflex.Model (build_model), got {type(plant).__name__}")
+    if not callable(controller):
+        raise TypeError(f"controller must be a jaxflex.Controller, got {type(controller).__name__}")
+    if not batch and hasattr(controller, "validate"):  # a batch's leaves carry a leading axis
+        controller.validate(plant)
+    check_model_finite(plant, "the plant")
 
 
 def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool) -> tuple[float, float]:
     """(fastest closed-loop rate, fastest open-loop rate or 0) [1/s]."""
+    _check_loop(plant, controller, batch)
     # Concrete plant and controller inside an outer trace (e.g. jit over the reference alone):
     # evaluate the Jacobian now rather than staging it into that trace.
     with jax.ensure_compile_time_eval():
@@ -194,9 +211,23 @@ def max_stable_dt(plant: Model, controller: Any, u_limit: Any = None, *, batch: 
     return float(RK4_STABILITY_LIMIT / max(closed, open_loop, 1e-300))
 
 
+def advised_dt(limit: float) -> float:
+    """``limit`` (a ``max_stable_dt``) to 4 significant digits, never above what ``simulate`` accepts:
+    the step an error message advises."""
+    value = float(f"{limit:.4g}")
+    if value <= limit * (1 + 1e-12):
+        return value
+    scale = 10.0 ** (np.floor(np.log10(limit)) - 3)
+    return float(np.floor(limit / scale) * scale)
+
+
 def check_step_size(plant: Model, controller: Any, dt: float, u_limit: Any = None, *, batch: bool = False) -> None:
     """Raise ``ValueError`` naming the fastest rate and the largest accepted dt if RK4 at
     ``dt`` would be unstable for ``controller`` on ``plant`` (concrete values only)."""
+    if dt is None or isinstance(dt, (str, bytes, bool)) or np.ndim(dt) != 0:
+        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    check_positive("dt", dt)
+    dt = float(dt)
     closed, open_loop = _rates(plant, controller, u_limit, batch)
     fastest = max(closed, open_loop, 1e-300)
     limit = RK4_STABILITY_LIMIT / fastest
@@ -219,7 +250,7 @@ def check_step_size(plant: Model, controller: Any, dt: float, u_limit: Any = Non
                 remedy = "a larger gains.eps"
     raise ValueError(
         f"dt = {dt:g} s is beyond RK4's stability limit: {reason}, and dt times that rate must stay "
-        f"below {RK4_STABILITY_LIMIT}. Use dt <= {limit:.4g} s (or {remedy})."
+        f"below {RK4_STABILITY_LIMIT}. Use dt <= {advised_dt(limit):g} s (or {remedy})."
     )
 
 
@@ -237,10 +268,15 @@ def _steps(t_final: Any, dt: Any) -> int:
     for name, value in (("t_final", t_final), ("dt", dt)):
         if isinstance(value, jax.core.Tracer):
             raise ValueError(f"{name} must be a concrete float (it fixes the number of steps), not a traced value")
-        if value is None or isinstance(value, (str, bytes)) or np.ndim(value) != 0:
+        if value is None or isinstance(value, (str, bytes, bool)) or np.ndim(value) != 0:
             raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
         check_positive(name, value)
     ratio = float(t_final) / float(dt)
+    if ratio > MAX_STEPS:
+        raise ValueError(
+            f"t_final / dt = {float(t_final):g} s / {float(dt):g} s = {ratio:.3g} steps, more than the "
+            f"{MAX_STEPS} (2**31 - 1) a run takes: use a larger dt"
+        )
     n_steps = round(ratio)
     if n_steps < 1 or abs(ratio - n_steps) > 1e-6 * max(1.0, ratio):
         raise ValueError(
@@ -339,9 +375,7 @@ def simulate(
         if np.any(np.isnan(lim) | (lim <= 0)):
             raise ValueError(f"u_limit must be > 0 per input [V] (+inf: no limit), got {fmt(lim)}")
     if is_concrete(plant, controller, u_limit_given):
-        bad = [n for n in ("A", "B", "C") if not np.all(np.isfinite(np.asarray(getattr(plant, n))))]
-        if bad:
-            raise ValueError(f"the plant's {', '.join(bad)} hold non-finite values: check the parameters")
+        check_model_finite(plant, "the plant")
         check_step_size(plant, controller, float(dt), u_limit_given)
 
     return _run_jit(

@@ -65,3 +65,43 @@ def check_shape(name: str, value: Any, shape: tuple[int, ...]) -> None:
     got = tuple(np.shape(value))
     if got != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got shape {got}")
+
+
+def check_model_finite(model: Any, who: str = "the model", fields: tuple[str, ...] = ("A", "B", "C")) -> None:
+    """Raise unless the model's state-space matrices are finite (concrete values only).
+
+    A NaN in the plant would otherwise surface as a numpy ``LinAlgError`` in a decoupling or an
+    eigenvalue solver, or as a misleading "not controllable", naming none of the fields.
+    """
+    values = [getattr(model, name) for name in fields]
+    if not is_concrete(*values):
+        return
+    bad = [name for name, v in zip(fields, values) if not np.all(np.isfinite(np.asarray(v)))]
+    if bad:
+        raise ValueError(f"{who}'s {', '.join(bad)} hold non-finite values: check the parameters")
+
+
+def int_option(low: int, high: int | None = None, name: str = "integer"):
+    """An ``argparse`` type: an integer in [low, high] (no upper bound with ``high=None``).
+
+    The message of a refused value names the value and the range; argparse prefixes the
+    option's name (``argument --samples: expected an integer >= 1, got 'abc'``). ``name``
+    is the type's ``__name__``, which argparse prints should anything else go wrong.
+    """
+    import argparse
+
+    wanted = f"an integer >= {low}" if high is None else f"an integer from {low} to {high}"
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            bound = f">= {low}" if high is None else f"from {low} to {high}"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
+        return value
+
+    parse.__name__ = parse.__qualname__ = name
+    parse.__doc__ = f"{wanted[0].upper()}{wanted[1:]}."
+    return parse

@@ -133,9 +133,7 @@ def register(subparsers) -> None:
         "model",
         help="print the frequencies, matrices and decoupling gains of a rig (default: the paper's); --plot draws it",
     )
-    p.add_argument(
-        "--config", help="TOML file whose [plant] table is the rig (README: Modelling your own rig)"
-    )
+    p.add_argument("--config", help="TOML file whose [plant] table is the rig (README: Modelling your own rig)")
     p.add_argument("--n-elements", type=int, default=None, help="beam elements (default 40; not with --config)")
     p.add_argument(
         "--n-modes", type=int, default=None, choices=(1, 2, 3, 4), help="flexible modes (default 2; not with --config)"
@@ -179,8 +177,17 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # bad input: one clear line, no traceback
         print(f"jaxflex {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # the command wrote what it keeps (tune: its checkpoint) on the way out
         print(f"jaxflex {args.command}: interrupted", file=sys.stderr)
+        if argv is None:
+            # Run as the program (console script, python -m): leave at once. A Ctrl-C that lands
+            # while XLA compiles returns here with the compilation still running on its own
+            # thread, and tearing the interpreter down under it segfaults (exit 139).
+            import os
+
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
 
 

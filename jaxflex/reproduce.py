@@ -444,6 +444,39 @@ def _check_out(out: str | os.PathLike) -> pathlib.Path:
     return path
 
 
+def _check_dt(model: jf.Model, scenarios: dict[str, Scenario], t_final: float, dt: float) -> None:
+    """Refuse, before any run, a dt that RK4 cannot take in some scenario, and advise one that every
+    scenario accepts (not the first failing scenario's limit, which a later scenario refuses)."""
+    from ._integrate import advised_dt
+
+    limits = {name: jf.max_stable_dt(model, controller(model, s)) for name, s in scenarios.items()}
+    worst = min(limits, key=limits.get)
+    if dt <= limits[worst] * (1 + 1e-12):
+        return
+    failing = [name for name, limit in limits.items() if dt > limit * (1 + 1e-12)]
+    try:
+        jf.check_step_size(model, controller(model, scenarios[failing[0]]), dt)
+        reason = ""
+    except ValueError as exc:
+        reason = ": " + str(exc).partition("stability limit: ")[2].partition(". Use dt")[0]
+    raise ValueError(
+        f"dt = {dt:g} s is beyond RK4's stability limit in {len(failing)} of the {len(limits)} scenarios "
+        f"(first {failing[0]}{reason}); use dt = {_dividing_dt(limits[worst], t_final):g} s: dt must stay "
+        f"<= {advised_dt(limits[worst]):g} s in every scenario ({worst} sets it) and divide t_final = {t_final:g} s"
+    )
+
+
+def _dividing_dt(limit: float, t_final: float) -> float:
+    """The largest round step (1, 2, 2.5 or 5 times a power of ten) <= ``limit`` dividing ``t_final``."""
+    for exponent in range(int(np.floor(np.log10(limit))), int(np.floor(np.log10(limit))) - 6, -1):
+        for mantissa in (5.0, 2.5, 2.0, 1.0):
+            step = float(f"{mantissa * 10.0**exponent:.12g}")
+            ratio = t_final / step
+            if step <= limit and abs(ratio - round(ratio)) <= 1e-9 * ratio:
+                return step
+    return t_final / np.ceil(t_final / limit)
+
+
 def reproduce(
     out: str | os.PathLike,
     *,
@@ -476,6 +509,7 @@ def reproduce(
         raise ValueError(f"dt = {dt:g} s must be at most t_final / 10 = {t_final / 10:g} s")
     model = jf.build_model(jf.LinkParams.paper(), n_elements)
     scenarios = {s.name: s for s in paper_scenarios()}
+    _check_dt(model, scenarios, t_final, dt)
     bar = jf.io.Progress(len(scenarios) + 1, "jaxflex reproduce") if progress else None
     trajs: dict[str, jf.Trajectory] = {}
     entries: dict[str, dict] = {}

@@ -165,7 +165,7 @@ def test_failed_agreement_exits_1_and_compare_writes_the_ratios(simulation_rows,
     out = tmp_path / "new"
     out.mkdir()
     argv = ["--no-baselines", "--rows", "single,batch", "--out", str(out), "--compare", str(old_file)]
-    assert bench.main([*argv, "--cpu-devices", "0"]) == 1
+    assert bench.main([*argv, "--cpu-devices", "1"]) == 1
     captured = capsys.readouterr()
     assert "implementations disagree" in captured.err
     assert "new/old" in captured.out

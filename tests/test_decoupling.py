@@ -61,7 +61,13 @@ def test_relative_degree_under_jit_and_grad():
 
 
 def test_patches_at_the_same_place_cannot_be_decoupled():
-    params = jf.LinkParams.paper().replace(r_s=jnp.array([0.10, 0.10]), r_e=jnp.array([0.125, 0.125]))
+    # Two patches over the same stretch: on the same face they would overlap (refused by
+    # LinkParams.validate); on opposite faces (a collocated pair) their forces are proportional.
+    params = jf.LinkParams.paper().replace(
+        r_s=jnp.array([0.10, 0.10]), r_e=jnp.array([0.125, 0.125]), sgn_zc=jnp.array([1.0, -1.0])
+    )
+    with pytest.raises(ValueError, match="PZT patches 1 and 2 overlap on the same face"):
+        jf.build_model(params.replace(sgn_zc=jnp.array([1.0, 1.0])))
     model = jf.build_model(params)
     with pytest.raises(jf.DecouplingError, match=r"patches 1 and 2 produce the same modal forces"):
         jf.decouple(model)

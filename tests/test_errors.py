@@ -128,8 +128,12 @@ def test_build_model_rejects_sizes(setup):
     params = setup[0]
     with pytest.raises(ValueError, match=r"n_modes must be an integer from 1 to 4, got 5"):
         jf.build_model(params, n_modes=5)
-    with pytest.raises(ValueError, match=r"n_elements must be an integer >= 4 \(for n_modes=2\), got 2"):
+    with pytest.raises(ValueError, match=r"n_elements must be an integer from 4 to 400 \(for n_modes=2\), got 2"):
         jf.build_model(params, n_elements=2)
+    with pytest.raises(ValueError, match=r"n_elements must be an integer from 4 to 400 \(for n_modes=2\), got 401"):
+        jf.build_model(params, n_elements=401)
+    with pytest.raises(ValueError, match=r"n_elements must be an integer from 8 to 400 \(for n_modes=4\), got 7"):
+        jf.build_model(jf.LinkParams.paper(4), n_elements=7, n_modes=4)
     with pytest.raises(ValueError, match=r"LinkParams.xi must have shape \(3,\), got shape \(2,\)"):
         jf.build_model(params, n_modes=3)
     with pytest.raises(TypeError, match="params must be a LinkParams"):

@@ -258,3 +258,10 @@ def test_tune_montecarlo_and_simulate_on_a_rig_from_a_file(tmp_path, capsys):
     assert cli.main(["simulate", "--controller", str(out / "controller.json"), "--config", str(one_mode),
                      "--out", str(sim)]) == 2  # fmt: skip
     assert "its rig has 1 modes" in capsys.readouterr().err
+
+
+def test_a_controller_file_that_is_not_utf8_is_named(tmp_path, capsys):
+    bad = tmp_path / "controller.json"
+    bad.write_bytes(b'{"format": "\xff"}')
+    assert cli.main(["simulate", "--controller", str(bad), "--out", str(tmp_path / "out")]) == 2
+    assert f"--controller {bad}: not UTF-8 text" in capsys.readouterr().err

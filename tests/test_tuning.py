@@ -207,8 +207,12 @@ def test_tune_compiles_once_and_reduces_cost(problem, monkeypatch):
     previous = [8546.70348106858, 7081.600466951535, 6132.930088205123, 5412.265744735516, 4808.794284651726,
                 4278.8647547982055]  # fmt: skip
     np.testing.assert_allclose(costs, previous, rtol=1e-10)
-    np.testing.assert_allclose(res.history[-1]["gains"]["lam"], [28.430960851835774, 10.000002971466575,
-                                                                 9.999994277749048], rtol=1e-9)  # fmt: skip
+    lam = res.history[-1]["gains"]["lam"]
+    np.testing.assert_allclose(lam[0], 28.430960851835774, rtol=1e-9)
+    # The modal channels' λ-gradients are at round-off level on this job: Adam's normalised step
+    # moves them by ~1e-6 in whichever direction the round-off points, and a 1e-11 change in the
+    # FEM model's round-off (the stiffness-normalised eigenproblem) flips that direction.
+    np.testing.assert_allclose(lam[1:], [10.000002971466575, 9.999994277749048], rtol=2e-6)
     # The summary is re-simulated with jf.simulate at the problem's dt.
     assert res.summary["tuned"]["cost"] == pytest.approx(min(costs), rel=1e-9)
     assert res.summary["initial"]["peak_voltage_V"] == pytest.approx(res.history[0]["peak_voltage_V"], rel=1e-9)

@@ -1,29 +1,19 @@
 """argparse value types shared by the ``jaxflex`` subcommands.
 
 Each type refuses a bad value with a message that names the value and the valid range;
-argparse prefixes it with the option's name.
+argparse prefixes it with the option's name. The factory is ``jaxflex._validation.int_option``
+(the core's own ``jaxflex model --n-elements`` uses it too).
 """
 
 from __future__ import annotations
 
-import argparse
-from collections.abc import Callable
+from jaxflex._validation import int_option
 
+non_negative_int = int_option(0, name="non-negative integer")
+positive_int = int_option(1, name="positive integer")
 
-def _int_at_least(low: int, name: str) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
-        return value
+SEED_MAX = 2**63 - 1
+"""Largest seed ``jax.random.key`` takes (a signed 64-bit integer; larger ones overflow)."""
 
-    parse.__name__ = parse.__qualname__ = name
-    parse.__doc__ = f"A count >= {low}."
-    return parse
-
-
-non_negative_int = _int_at_least(0, "non_negative_int")
-positive_int = _int_at_least(1, "positive_int")
+seed = int_option(0, SEED_MAX, name="seed")
+"""A PRNG seed: an integer from 0 to 2**63 - 1, what ``jax.random.key`` accepts."""

@@ -137,17 +137,33 @@ class Checkpointer:
         """The state saved at ``path``; ``template`` (a fresh state) gives the optimiser state's structure.
 
         Raises:
-            ValueError: no checkpoint there, not a tune checkpoint, or another fingerprint.
+            ValueError: no checkpoint there, not a tune checkpoint (not JSON, truncated, a key
+                missing or of the wrong type: the message names the file and the key), or
+                another fingerprint.
         """
         path = self.path
         if not path.exists():
             raise ValueError(f"--resume: no checkpoint at {path}")
+        fix = "delete it, or run without --resume to start afresh"
         try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} is not a jaxflex tune checkpoint ({exc})") from None
+            data = json.loads(path.read_bytes().decode("utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(
+                f"{path} is not a jaxflex tune checkpoint (unreadable or truncated: {exc}); {fix}"
+            ) from None
         if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise ValueError(f"{path} is not a jaxflex tune checkpoint")
+            what = f"a JSON {type(data).__name__}" if not isinstance(data, dict) else f"format {data.get('format')!r}"
+            raise ValueError(f"{path} is not a jaxflex tune checkpoint ({what}, expected format {FORMAT!r}); {fix}")
+        try:
+            return self._decode(data, template)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            if isinstance(exc, ValueError) and str(exc).startswith(str(path)):
+                raise
+            detail = f"key {exc.args[0]!r} missing" if isinstance(exc, KeyError) else str(exc)
+            raise ValueError(f"{path} is a damaged jaxflex tune checkpoint ({detail}); {fix}") from None
+
+    def _decode(self, data: dict, template: TunerState) -> TunerState:
+        path = self.path
         if data["fingerprint"] != self.fingerprint:
             raise ValueError(
                 f"{path} was written for a different problem or tuner settings (fingerprint "
@@ -158,8 +174,13 @@ class Checkpointer:
         if prev is not None:
             prev = (jnp.asarray(decode_array(prev["theta"])), decode_tree(template.opt_state, prev["state"]))
         best_theta = data.get("best_theta")
+        theta = decode_array(data["theta"])
+        if theta.shape != np.shape(template.theta):
+            raise ValueError(f"theta has shape {theta.shape}, this search space {np.shape(template.theta)}")
+        if not isinstance(data["history"], list):
+            raise ValueError(f"history is a JSON {type(data['history']).__name__}, not a list")
         return TunerState(
-            theta=jnp.asarray(decode_array(data["theta"])),
+            theta=jnp.asarray(theta),
             opt_state=opt_state,
             prev=prev,
             iteration=int(data["iteration"]),

@@ -34,7 +34,8 @@ import numpy as np
 
 import jaxflex as jf
 
-from .argtypes import non_negative_int, positive_int
+from .argtypes import SEED_MAX, non_negative_int, positive_int
+from .argtypes import seed as seed_arg
 from .baseline import METHODS, search
 from .config import load_config, problem_from_config, tuner_kwargs
 from .export import write_controller
@@ -108,6 +109,8 @@ def _check_robust_args(args: argparse.Namespace) -> None:
             raise ValueError("--cvar-alpha needs --risk cvar")
         if not (0.0 <= args.cvar_alpha < 1.0):
             raise ValueError(f"--cvar-alpha must lie in [0, 1), got {args.cvar_alpha:g}")
+    if args.holdout_seed is None and args.seed == SEED_MAX:
+        raise ValueError(f"--seed {args.seed} leaves no default --holdout-seed (seed + 1): give --holdout-seed")
     if args.holdout_seed is not None and args.holdout_seed == args.seed:
         raise ValueError(f"--holdout-seed must differ from --seed ({args.seed}): the held-out plants must be new ones")
 
@@ -348,20 +351,23 @@ def _run_robust(
     return 0
 
 
-def _axis(spec: str, controller) -> tuple[str, np.ndarray]:
+def _axis(spec: str, controller, option: str = "sweep axis") -> tuple[str, np.ndarray]:
     parts = spec.split(":")
     if len(parts) not in (4, 5):
-        raise ValueError(f"sweep axis must be NAME:LOW:HIGH:N[:lin], got {spec!r}")
+        raise ValueError(f"{option} must be NAME:LOW:HIGH:N[:lin], got {spec!r}")
     name = parts[0]
-    parse_name(name, controller)
+    try:
+        parse_name(name, controller)
+    except ValueError as exc:
+        raise ValueError(f"{option} {spec!r}: {exc}") from None
     try:
         lo, hi, n = float(parts[1]), float(parts[2]), int(parts[3])
     except ValueError:
-        raise ValueError(f"sweep axis {spec!r}: LOW and HIGH must be numbers and N an integer") from None
-    if not (0 < lo < hi) or not (2 <= n <= 1000):
-        raise ValueError(f"sweep axis {spec!r}: need 0 < LOW < HIGH and 2 <= N <= 1000")
+        raise ValueError(f"{option} {spec!r}: LOW and HIGH must be numbers and N an integer") from None
+    if not (0 < lo < hi < np.inf) or not (2 <= n <= 1000):
+        raise ValueError(f"{option} {spec!r}: need 0 < LOW < HIGH < inf and 2 <= N <= 1000")
     if len(parts) == 5 and parts[4] != "lin":
-        raise ValueError(f"sweep axis {spec!r}: the fifth field may only be 'lin'")
+        raise ValueError(f"{option} {spec!r}: the fifth field may only be 'lin'")
     values = np.linspace(lo, hi, n) if len(parts) == 5 else np.geomspace(lo, hi, n)
     return name, values
 
@@ -378,22 +384,35 @@ def _run_sweep(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.baseline != "none" and args.baseline_budget < 1:
         raise ValueError(f"--baseline-budget must be >= 1, got {args.baseline_budget}")
+    if args.baseline != "none" and args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1 with --baseline {args.baseline} (one baseline run per seed), got 0")
     # The sweep maps the paper's job unless the config names another.
     given = cfg.get("given", set())
     structure = cfg["problem"]["controller"] if "problem.controller" in given else "decoupled"
     reference = cfg["problem"]["reference"] if "problem.reference" in given else "step"
     problem = problem_from_config(cfg, structure, reference)
     base = problem.controller  # the config's initial gains
-    x = _axis(args.x, base)
-    y = _axis(args.y, base)
+    x = _axis(args.x, base, "--x")
+    y = _axis(args.y, base, "--y")
     tuned_dir = pathlib.Path(args.tuned) if args.tuned else None
     tuned_summary = history = None
     if tuned_dir is not None:
         try:
             tuned_summary = json.loads((tuned_dir / "summary.json").read_text())
             history = json.loads((tuned_dir / "history.json").read_text())["history"]
-        except (OSError, json.JSONDecodeError, KeyError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as exc:
             raise ValueError(f"--tuned {tuned_dir}: cannot read summary.json and history.json ({exc})") from None
+        # The tune's costs and settle times are of its own horizon and step: compared with a grid
+        # of another, they would mislead (a 10 s tune against a 2 s grid).
+        for key, unit, mine in (("t_final", "horizon", problem.t_final), ("dt", "step dt", problem.dt)):
+            theirs = tuned_summary.get(key) if isinstance(tuned_summary, dict) else None
+            if not isinstance(theirs, (int, float)) or isinstance(theirs, bool):
+                raise ValueError(f"--tuned {tuned_dir}: summary.json holds no {key} (is it a jaxflex tune folder?)")
+            if abs(theirs - mine) > 1e-9 * max(abs(mine), 1e-300):
+                raise ValueError(
+                    f"--tuned {tuned_dir} was tuned with a {unit} of {theirs:g} s and the sweep's is {mine:g} s: "
+                    f"give the sweep the tune's config (problem.{key} = {theirs:g})"
+                )
     out = pathlib.Path(args.out)
     n_pts = x[1].size * y[1].size
     print(f"jaxflex sweep: {x[0]} x {y[0]}, {n_pts} closed-loop simulations at dt {problem.dt:g} s")
@@ -530,7 +549,7 @@ def register(subparsers) -> None:
         metavar="N",
         help="tune on N plants drawn from the --uncertainty distribution (saturated); compare on held-out plants",
     )
-    r.add_argument("--seed", type=int, default=0, help="PRNG seed of the training plants (default 0)")
+    r.add_argument("--seed", type=seed_arg, default=0, help="PRNG seed of the training plants (default 0)")
     r.add_argument(
         "--risk",
         choices=("mean", "cvar", "pass"),
@@ -539,7 +558,7 @@ def register(subparsers) -> None:
     )
     r.add_argument("--cvar-alpha", type=float, help="CVaR level in [0, 1) with --risk cvar (default 0.9)")
     r.add_argument("--holdout", type=positive_int, help="held-out plants for the comparison (default 256)")
-    r.add_argument("--holdout-seed", type=int, help="PRNG seed of the held-out plants (default seed + 1)")
+    r.add_argument("--holdout-seed", type=seed_arg, help="PRNG seed of the held-out plants (default seed + 1)")
     r.add_argument("--chunk-size", type=positive_int, help="plants per checkpointed chunk (default 8)")
     add_uncertainty_args(p)  # training and held-out plants
     p.set_defaults(func=_run_tune)
@@ -554,6 +573,6 @@ def register(subparsers) -> None:
     s.add_argument("--baseline", choices=("none", *METHODS), default="none", help="gradient-free search to compare")
     s.add_argument("--baseline-budget", type=int, default=3000, help="simulations per baseline run (default 3000)")
     s.add_argument("--seeds", type=non_negative_int, default=3, help="baseline runs with seeds 0..N-1 (default 3)")
-    s.add_argument("--chunk", type=int, default=32, help="points per vmapped batch (default 32)")
+    s.add_argument("--chunk", type=positive_int, default=32, help="points per vmapped batch (default 32)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_run_sweep)

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .argtypes import non_negative_int, positive_int
+from .argtypes import non_negative_int, positive_int, seed
 from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
 from .montecarlo.stats import slew_time_percentiles
 from .structures import REFERENCES, SLEW_T_FINAL, STRUCTURES, is_paper_job, slew_problem, structure_space
@@ -298,11 +298,11 @@ def register(subparsers) -> None:
     p.add_argument("--rows", help="STRUCTURE:REFERENCE[,...] (default: every structure on every reference)")
     p.add_argument("--iterations", type=non_negative_int, default=150, help="nominal tuning iterations per row (150)")
     p.add_argument("--samples", type=positive_int, default=1024, help="held-out Monte Carlo plants per row (1024)")
-    p.add_argument("--holdout-seed", type=int, default=1, help="PRNG seed of the held-out plants (default 1)")
+    p.add_argument("--holdout-seed", type=seed, default=1, help="PRNG seed of the held-out plants (default 1)")
     p.add_argument("--robust-best", type=non_negative_int, default=2, help="robust-tune the best N rows (default 2)")
     p.add_argument("--robust", type=positive_int, default=8, help="training plants of robust tuning (default 8)")
     p.add_argument("--robust-iterations", type=non_negative_int, default=30, help="robust tuning iterations (30)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the training plants (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="PRNG seed of the training plants (default 0)")
     p.add_argument("--t-final", type=float, help=f"horizon of the slew rows [s] (default {SLEW_T_FINAL:g})")
     p.add_argument("--resume", action="store_true", help="keep the rows of OUT/comparison.json, run the rest")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -220,9 +220,11 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
     """
     path = pathlib.Path(path)
     try:
-        record = json.loads(path.read_text())
+        record = json.loads(path.read_bytes().decode("utf-8"))
     except OSError as exc:
         raise ValueError(f"--controller {path}: cannot read it ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"--controller {path}: not UTF-8 text (byte {exc.start}): give a controller.json") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"--controller {path}: not JSON ({exc})") from None
     if not isinstance(record, dict) or record.get("format") != FORMAT:

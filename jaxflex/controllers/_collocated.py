@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_shape, fmt, is_concrete
+from .._validation import check_model_finite, check_shape, fmt, is_concrete
 from ..plant import Model
 from ._base import Controller
 from ._decoupling import DecouplingError
@@ -180,6 +180,7 @@ class PartialSMC(Controller):
             rate = np.r_[5.0, np.full(n - 1, 100.0)]
             gains = SMCGains.create(np.r_[5.0, np.full(n - 1, 20.0)], k, k / rate, dtype=dtype)
         gains = jax.tree_util.tree_map(lambda g: jnp.broadcast_to(jnp.asarray(g, dtype=dtype), (n,)), gains)
+        check_model_finite(model)  # a NaN would end in numpy's "SVD did not converge"
         c_p = model.C[1:]
         d_pp = (c_p @ model.A @ model.B)[:, 1:]
         if d_pp.shape[0] != d_pp.shape[1]:

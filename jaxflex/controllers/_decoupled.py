@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import fmt, is_concrete
+from .._validation import check_model_finite, fmt, is_concrete
 from ..plant import Model
 from ._base import Controller
 from ._decoupling import Decoupling, decouple
@@ -66,7 +66,11 @@ class DecoupledSMC(Controller):
         """
         if switching not in SWITCHING:
             raise ValueError(f"switching must be one of {SWITCHING}, got {switching!r}")
+        check_model_finite(model)
         dec = decouple(model) if decoupling is None else decoupling
+        for name in ("F", "G"):
+            if is_concrete(getattr(dec, name)) and not np.all(np.isfinite(np.asarray(getattr(dec, name)))):
+                raise ValueError(f"decoupling.{name} holds non-finite values: recompute it with jf.decouple(model)")
         if any(d != 1 for d in dec.relative_degree):
             raise ValueError(
                 f"the sliding surfaces s = lambda e + e' need relative degree 1 on every output, "

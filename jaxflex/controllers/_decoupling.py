@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import is_concrete
+from .._validation import check_model_finite, is_concrete
 from ..plant import Model
 
 # C_i A^j B counts as zero below this fraction of |C_i A^j| |B|.
@@ -86,6 +86,7 @@ def decouple(model: Model, relative_degree: Sequence[int] | None = None) -> Deco
         DecouplingError: D is singular (for example two patches at the same place, or a
             patch that excites no mode), or there are not as many inputs as outputs.
     """
+    check_model_finite(model)  # a NaN would read as "output 0 is not affected by any input"
     n_out, n_in = model.C.shape[-2], model.B.shape[-1]
     if n_out != n_in:
         raise DecouplingError(

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_shape, fmt, is_concrete
+from .._validation import check_model_finite, check_shape, fmt, is_concrete
 from ..plant import Model
 from ._base import Controller
 from ._decoupling import DecouplingError
@@ -58,6 +58,7 @@ class JointLinearisedSMC(Controller):
         dtype = jnp.result_type(model.A)
         gains = SMCGains.create(10.0, 10.0, 0.01, dtype=dtype) if gains is None else gains
         gains = jax.tree_util.tree_map(lambda g: jnp.asarray(g, dtype=dtype)[..., :1], gains)
+        check_model_finite(model)
         c1 = model.C[0]
         c1a = c1 @ model.A
         d_m = c1a @ model.B[:, 0]

@@ -3,8 +3,10 @@
 Hermite cubic elements with two nodal degrees of freedom (w, w'). The element mass
 matrix carries the element length l in its prefactor, rho*S*l/420 (README, Model note 3).
 The generalised symmetric eigenproblem K v = omega^2 M v is solved in its inverse form
-(M v = omega^-2 K v, Jacobi-scaled, reduced with a Cholesky factor of K) with ``eigh``,
-so that gradients flow to the parameters. Round-off in omega_1 is about 1e-10 relative.
+(M v = omega^-2 K v) in a basis of stiffness-normalised element deformations, where K is
+the identity (``stiffness_basis``), with ``eigh``, so that gradients flow to the
+parameters. Round-off in omega_1 is that of the working precision (about 1e-7 relative in
+float32, 1e-13 in float64), whatever the number of elements.
 
 Modes are normalised so that  int_0^L phi_i(r)^2 dr = L  (dimensionless shapes, the
 classical cantilever normalisation, for which |phi_i(L)| = 2) with phi_i(L) > 0.
@@ -16,7 +18,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 
 # Two- and three-point Gauss–Legendre rules on [0, 1].
@@ -83,35 +84,61 @@ def assemble(n_elements: int, rho_s: jax.Array, ei: jax.Array, length: jax.Array
     return m[2:, 2:], k[2:, 2:]
 
 
+def stiffness_basis(n_elements: int, ei: jax.Array, length: jax.Array, dtype) -> jax.Array:
+    """Nodal dofs of unit, stiffness-normalised element deformations; shape (2n, 2n).
+
+    Each element's strain energy depends only on its deformation relative to the rigid
+    motion of its left node, (delta, dtheta) = (w_b - w_a - l w'_a, w'_b - w'_a), through
+    the 2x2 block EI/l^3 [[12, -6l], [-6l, 4l^2]] = G G^T. With the deformations written as
+    (delta, dtheta)_e = G^-T y_e, column 2e + k of the returned P holds the clamped-free
+    beam's nodal dofs when y_e[k] = 1 and every other y vanishes, so that  P^T K P = I
+    exactly: the nodal values are sums (integrals) of the element deformations, and no
+    ill-conditioned matrix is ever factorised or inverted.
+    """
+    l = length / n_elements
+    inv_l = 1.0 / l
+    inv_s = jnp.sqrt(l**3 * (1.0 / ei))  # 1 / sqrt(EI / l^3)
+    node, elem = np.arange(n_elements)[:, None], np.arange(n_elements)[None, :]
+    after = jnp.asarray(elem <= node, dtype)  # element j deforms node e's dofs when j <= e
+    lever = jnp.asarray(np.where(elem < node, node - elem, 0), dtype)  # w_e moves by (e - j) l dtheta_j
+    w_y1 = after * (inv_s / (2.0 * np.sqrt(3.0)))
+    w_y2 = after * (0.5 * inv_s) + lever * inv_s
+    t_y1 = jnp.zeros_like(after)
+    t_y2 = after * (inv_l * inv_s)
+    blocks = jnp.stack([jnp.stack([w_y1, w_y2], axis=-1), jnp.stack([t_y1, t_y2], axis=-1)], axis=1)
+    return blocks.reshape(2 * n_elements, 2 * n_elements)
+
+
 def clamped_free_modes(
     n_elements: int, n_modes: int, rho_s: jax.Array, ei: jax.Array, length: jax.Array
-) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array]:
     """Lowest ``n_modes`` clamped-free modes.
 
-    Returns ``(omega, nodal, m_red, k_red)``: angular frequencies [rad/s], the nodal
-    vectors of the normalised shapes including the clamped hub dofs (shape
-    (2*(n_elements+1), n_modes)), and the reduced global matrices.
+    Returns ``(omega, nodal, m_red, k_red, k_modal)``: angular frequencies [rad/s], the
+    nodal vectors of the normalised shapes including the clamped hub dofs (shape
+    (2*(n_elements+1), n_modes)), the reduced global matrices, and the modal stiffness
+    E I int(phi_i'' phi_j'') computed from the element deformations (v^T K v would lose
+    its digits to cancellation, the nodal K spanning ~10 orders of magnitude).
     """
     m_red, k_red = assemble(n_elements, rho_s, ei, length)
-    # Solve the inverse problem  M v = mu K v,  mu = 1 / omega^2, on the Jacobi-scaled
-    # matrices: the lowest modes become the largest, best-resolved eigenvalues (about 40x
-    # less round-off in omega_1 than reducing K with a Cholesky factor of M).
-    d = 1.0 / jnp.sqrt(jnp.diag(k_red))
-    k_s = k_red * d[:, None] * d[None, :]
-    m_s = m_red * d[:, None] * d[None, :]
-    chol = jnp.linalg.cholesky(k_s)
-    tmp = jsl.solve_triangular(chol, m_s, lower=True)
-    s_std = jsl.solve_triangular(chol, tmp.T, lower=True).T
-    mu, u = jnp.linalg.eigh(0.5 * (s_std + s_std.T))
+    # Solve the inverse problem  M v = mu K v,  mu = 1 / omega^2, in the stiffness-normalised
+    # basis v = P y (P^T K P = I): S = P^T M P is a well-scaled dense matrix whose largest
+    # eigenvalues are the lowest modes, resolved to the working precision's round-off
+    # (float32 included), whatever the number of elements.
+    p = stiffness_basis(n_elements, ei, length, m_red.dtype)
+    s = p.T @ m_red @ p
+    mu, u = jnp.linalg.eigh(0.5 * (s + s.T))
     mu, u = mu[::-1][:n_modes], u[:, ::-1][:, :n_modes]
-    v = d[:, None] * jsl.solve_triangular(chol.T, u, lower=False)
+    v = p @ u
     # Normalise to int(phi^2) = L, i.e. v^T M v = rho S L, with the tip displacement positive.
-    v = v * jnp.sqrt(rho_s * length / jnp.einsum("im,ij,jm->m", v, m_red, v))[None, :]
-    tip = v[-2, :]
-    v = v * jnp.where(tip < 0, -1.0, 1.0)[None, :]
+    scale = jnp.sqrt(rho_s * length / jnp.einsum("im,ij,jm->m", v, m_red, v))
+    scale = scale * jnp.where(v[-2, :] < 0, -1.0, 1.0)
+    v = v * scale[None, :]
+    y = u * scale[None, :]  # the modes' element deformations: E I int(phi'' phi'') = y^T y
+    k_modal = y.T @ y
     nodal = jnp.concatenate([jnp.zeros((2, n_modes), v.dtype), v], axis=0)
     omega = 1.0 / jnp.sqrt(mu)
-    return omega, nodal, m_red, k_red
+    return omega, nodal, m_red, k_red, k_modal
 
 
 def element_dofs(nodal: jax.Array, element: jax.Array) -> jax.Array:

@@ -25,6 +25,7 @@ import numpy as np
 from .._validation import check_shape
 from . import _fem
 from ._params import LinkParams
+from ._rig import MAX_ELEMENTS
 
 
 @jax.tree_util.register_dataclass
@@ -99,7 +100,8 @@ def build_model(
 
     Args:
         params: physical parameters (``LinkParams.paper()`` for the default preset).
-        n_elements: number of Hermite beam elements (>= 2 * n_modes, default 40).
+        n_elements: number of Hermite beam elements, from max(4, 2 * n_modes) to
+            ``jaxflex.plant.MAX_ELEMENTS`` = 400 (default 40).
         n_modes: number of flexible modes kept, 1 to 4 (default 2, the paper's choice).
         pzt_cross_stiffness: full PZT stiffness matrix (default). ``False`` keeps only its
             diagonal, the paper's orthogonality assumption (README, Model note 6).
@@ -114,9 +116,14 @@ def build_model(
     """
     if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= 4:
         raise ValueError(f"n_modes must be an integer from 1 to 4, got {n_modes!r}")
-    if not isinstance(n_elements, (int, np.integer)) or n_elements < max(4, 2 * n_modes):
+    low = max(4, 2 * n_modes)
+    if (
+        not isinstance(n_elements, (int, np.integer))
+        or isinstance(n_elements, bool)
+        or not low <= n_elements <= MAX_ELEMENTS
+    ):
         raise ValueError(
-            f"n_elements must be an integer >= {max(4, 2 * n_modes)} (for n_modes={n_modes}), got {n_elements!r}"
+            f"n_elements must be an integer from {low} to {MAX_ELEMENTS} (for n_modes={n_modes}), got {n_elements!r}"
         )
     if not isinstance(params, LinkParams):
         raise TypeError(f"params must be a LinkParams, got {type(params).__name__}")
@@ -131,9 +138,10 @@ def build_model(
         check_shape(f"LinkParams.{name}", getattr(params, name), ())
     params.validate()
     dtype = jnp.result_type(params.rho)
-    # The assembled stiffness spans ~10 orders of magnitude: in float32 the lowest
-    # eigenvalues drown in its round-off (omega_1 comes out ~20% high). Whenever float64
-    # is available the FEM and the model are computed in it and cast back to ``dtype``.
+    # The FEM eigenproblem is solved in a stiffness-normalised basis (_fem), accurate to the
+    # working precision's round-off, float32 included (x64 off: omega_1 to ~1e-6 relative).
+    # Whenever float64 is available the model is still computed in it and cast back to
+    # ``dtype``: the decoupling gains downstream span ~15 orders of magnitude.
     work = jnp.float64 if jax.config.jax_enable_x64 else dtype
     model = _build(params.astype(work), n_elements, n_modes, pzt_cross_stiffness)
     if work != dtype:
@@ -145,10 +153,10 @@ def _build(p: LinkParams, n_elements: int, n_modes: int, pzt_cross_stiffness: bo
     dtype = jnp.result_type(p.rho)
     rho_s = p.rho * p.S
     ei = p.E * p.I
-    omega, nodal, m_red, k_red = _fem.clamped_free_modes(n_elements, n_modes, rho_s, ei, p.L)
+    omega, nodal, m_red, _, k_modal = _fem.clamped_free_modes(n_elements, n_modes, rho_s, ei, p.L)
     v = nodal[2:]
     m_modal = v.T @ m_red @ v  # rho S int(phi_i phi_j) — diagonal up to round-off
-    k_modal = v.T @ k_red @ v  # E I int(phi_i'' phi_j'')
+    # k_modal = E I int(phi_i'' phi_j''), from the modes' element deformations (_fem)
     moment = rho_s * _fem.integrate_moment(nodal, p.L)  # rho S int(phi_i r)
 
     # PZT patches: curvature integrals over each patch (vmapped over patches).

@@ -32,7 +32,7 @@ import numpy as np
 
 from ._params import LinkParams
 
-#: Largest number of beam elements: beyond it the FEM eigenproblem loses accuracy in float64.
+#: Largest number of beam elements (``build_model``'s bound; 40 resolve omega_1 to 3e-9 already).
 MAX_ELEMENTS = 400
 #: Flexible modes a model can keep.
 MODES_RANGE = (1, 4)

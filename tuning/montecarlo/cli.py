@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..argtypes import positive_int
+from ..argtypes import positive_int, seed
 
 
 def register(subparsers) -> None:
@@ -30,7 +30,7 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[0],
     )
     p.add_argument("--samples", type=positive_int, default=4096, help="number of sampled plants (default 4096)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed: same seed, same numbers (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="PRNG seed: same seed, same numbers (default 0)")
     p.add_argument(
         "--gains",
         type=pathlib.Path,
@@ -154,9 +154,16 @@ def load_gains(path: pathlib.Path | None, n_channels: int):
     if path is None:
         return jf.SMCGains.paper(n_channels - 1), "paper"
     try:
-        data = json.loads(pathlib.Path(path).read_text())
+        data = json.loads(pathlib.Path(path).read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise ValueError(f"--gains: file {str(path)!r} not found") from None
+    except OSError as exc:
+        raise ValueError(f"--gains: cannot read {str(path)!r}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"--gains: {str(path)!r} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}): "
+            "give a JSON file"
+        ) from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"--gains: {str(path)!r} is not JSON ({exc})") from None
     for where in (("tuned", "gains"), ("gains",), ()):
@@ -175,6 +182,40 @@ def load_gains(path: pathlib.Path | None, n_channels: int):
     return gains, str(path)
 
 
+def _eps_rate_for(dt: float) -> float:
+    """``TuningProblem.eps_rate`` for a study at ``dt``: the default, unless the tuner's bound is lower."""
+    import jaxflex as jf
+
+    from ..problem import TuningProblem
+
+    return min(TuningProblem.eps_rate, 0.5 * jf.RK4_STABILITY_LIMIT / dt)
+
+
+def _check_dt(problem, option: str) -> None:
+    """Refuse a step too large for RK4 with the controller under test, naming the option and the largest
+    step, or so small that the horizon holds more steps than a run takes."""
+    import jaxflex as jf
+    from jaxflex._integrate import MAX_STEPS
+
+    if problem.t_final / problem.dt > MAX_STEPS:
+        raise ValueError(
+            f"{option} = {problem.dt:g} s is too small: the horizon of {problem.t_final:g} s would take "
+            f"{problem.t_final / problem.dt:.3g} steps, more than the {MAX_STEPS} (2**31 - 1) a run takes"
+        )
+    u_limit = problem.limits if problem.saturate else None
+    try:
+        jf.check_step_size(problem.model, problem.controller, float(problem.dt), u_limit)
+    except ValueError as exc:
+        from jaxflex._integrate import advised_dt
+
+        limit = advised_dt(jf.max_stable_dt(problem.model, problem.controller, u_limit))
+        reason = str(exc).partition("stability limit: ")[2].partition(". Use dt")[0] or str(exc)
+        raise ValueError(
+            f"{option} = {problem.dt:g} s is too large: beyond RK4's stability limit with these gains ({reason}); "
+            f"the largest allowed is {limit:g} s"
+        ) from None
+
+
 def run(args: argparse.Namespace) -> int:
     _set_host_devices(args.host_devices)
     import jax
@@ -187,15 +228,23 @@ def run(args: argparse.Namespace) -> int:
     from .stats import slew_time_percentiles
     from .study import monte_carlo
 
-    for name in ("t_final", "dt", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm", "tip_tol_mm"):
+    names = ("t_final", "dt", "settle_time", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm", "tip_tol_mm")
+    for name in names:
         value = getattr(args, name)
-        if value is not None and (not math.isfinite(value) or value < 0 or (value == 0 and name in ("t_final", "dt"))):
-            raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got {value}")
+        positive = name in ("t_final", "dt", "settle_time")
+        if value is not None and (not math.isfinite(value) or value < 0 or (value == 0 and positive)):
+            bound = "> 0" if positive else ">= 0"
+            raise ValueError(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
+    if args.noise_std is not None and not all(math.isfinite(v) and v >= 0 for v in args.noise_std):
+        raise ValueError(f"--noise-std must be finite numbers >= 0 [state units], got {args.noise_std}")
     overrides = {"saturate": bool(args.saturate)}
     if args.t_final is not None:
         overrides["t_final"] = args.t_final
     if args.dt is not None:
         overrides["dt"] = args.dt
+        # Monte Carlo tunes nothing: the tuner's switching-rate rule (problem.eps_rate, at most half
+        # RK4's limit / dt) does not apply. The RK4 check of the gains under test does (below).
+        overrides["eps_rate"] = _eps_rate_for(args.dt)
     rig = None
     if args.config is not None:
         if args.controller is not None:
@@ -221,6 +270,7 @@ def run(args: argparse.Namespace) -> int:
             reference=loaded.reference,
             t_final=overrides.get("t_final", loaded.t_final),
             dt=overrides.get("dt", loaded.dt),
+            eps_rate=_eps_rate_for(overrides.get("dt", loaded.dt)),
             u_limit=loaded.u_limit_V,
             saturate=bool(args.saturate) or loaded.saturate,
         )
@@ -234,6 +284,8 @@ def run(args: argparse.Namespace) -> int:
         # The paper's controller on the nominal model, with the gains under test.
         problem = problem.replace(controller=jf.DecoupledSMC.build(problem.model, gains, problem.switching))
     problem.validate()
+    where = f"the dt of {args.controller}" if args.controller is not None else "the default dt (set --dt)"
+    _check_dt(problem, "--dt" if args.dt is not None else where)
     uncertainty = uncertainty_from_args(
         args,
         tip_deflection_m=args.tip_deflection_mm * 1e-3,
