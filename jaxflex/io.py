@@ -65,6 +65,18 @@ def check_output_dir(path: str | os.PathLike, option: str = "--out") -> pathlib.
     return path
 
 
+def read_text(path: str | os.PathLike, label: str, hint: str = "") -> str:
+    """The UTF-8 text of ``path``; ``ValueError`` naming ``label`` (e.g. ``"config FILE"``) for a
+    file that cannot be read or is not UTF-8 (with the offending byte, then ``hint``)."""
+    try:
+        return pathlib.Path(path).read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read {label}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        byte = exc.object[exc.start]
+        raise ValueError(f"{label} is not UTF-8 text (byte {byte:#04x} at offset {exc.start}){hint}") from None
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     with atomic_open(path, "w") as fh:
         fh.write(text)

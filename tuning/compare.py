@@ -150,9 +150,10 @@ def run(args: argparse.Namespace) -> int:
 
     import jaxflex as jf
 
-    from .export import closed_loop_bode, note_unused_sections, write_controller
+    from .config import note_unused_sections
+    from .export import write_controller
     from .montecarlo import build_plants
-    from .report import plot_trajectory
+    from .report import closed_loop_bode, plot_trajectory
     from .sampling import sample
     from .structures import reference_report
 

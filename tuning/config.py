@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+import sys
 import tomllib
 from collections.abc import Callable
 from typing import Any
@@ -231,15 +232,7 @@ def load_config(path: str | pathlib.Path | None) -> dict:
     if path is None:
         return validate_config({})
     path = pathlib.Path(path)
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except OSError as exc:
-        raise ValueError(f"cannot read config {path}: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ValueError(
-            f"config {path} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}): "
-            "TOML files must be UTF-8; save it as UTF-8"
-        ) from None
+    text = jf.io.read_text(path, f"config {path}", ": TOML files must be UTF-8; save it as UTF-8")
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -381,3 +374,11 @@ def tuner_kwargs(cfg: dict) -> dict:
         "checkpoint_every": t["checkpoint_every"],
         "max_retries": t["max_retries"],
     }
+
+
+def note_unused_sections(cfg: dict, command: str, path: Any) -> None:
+    """Say on stderr which given config tables ``command`` does not read (it reads ``[plant]``)."""
+    unused = sorted({k.split(".")[0] for k in cfg.get("given", ()) if not k.startswith("plant.")})
+    if unused:
+        tables = ", ".join(f"[{t}]" for t in unused)
+        print(f"jaxflex {command}: note: reads only [plant] from {path}; {tables} not used", file=sys.stderr)

@@ -295,7 +295,7 @@ def simulate_loaded(loaded: LoadedController, *, plant: jf.Model | None = None) 
 
 
 def _run_simulate(args: Any) -> int:
-    from .report import plot_trajectory
+    from .report import closed_loop_bode, plot_trajectory
 
     cfg = None
     if args.config is not None:
@@ -306,7 +306,7 @@ def _run_simulate(args: Any) -> int:
     out = pathlib.Path(args.out)
     plant, on = None, "its nominal plant"
     if cfg is not None:
-        from .config import config_model
+        from .config import config_model, note_unused_sections
 
         note_unused_sections(cfg, "simulate", args.config)
         plant = config_model(cfg)
@@ -361,40 +361,6 @@ def _run_simulate(args: Any) -> int:
     )
     print(f"wrote {out}/summary.json, trajectory.npz, response.png, closed_loop_bode.png")
     return 0
-
-
-def note_unused_sections(cfg: dict, command: str, path: Any) -> None:
-    """Say on stderr which given config tables ``command`` does not read (it reads ``[plant]``)."""
-    import sys
-
-    unused = sorted({k.split(".")[0] for k in cfg.get("given", ()) if not k.startswith("plant.")})
-    if unused:
-        tables = ", ".join(f"[{t}]" for t in unused)
-        print(f"jaxflex {command}: note: reads only [plant] from {path}; {tables} not used", file=sys.stderr)
-
-
-def closed_loop_bode(controllers: dict[str, Any], plant: jf.Model, path: pathlib.Path) -> dict[str, Any]:
-    """Bode plot of each controller's closed loop on ``plant`` from the joint reference to the
-    joint and the tip (``jf.closed_loop_statespace``: exact for a law linear in the state, the
-    linearisation at zero error for a SMC); returns the closed-loop poles and bandwidth."""
-    systems, report = {}, {}
-    for name, ctrl in controllers.items():
-        linear = isinstance(ctrl, jf.LQR)
-        ss = jf.closed_loop_statespace(plant, ctrl)
-        label = name if linear else f"{name} (linearised at e = 0)"
-        systems[label] = ss
-        h = np.abs(jf.frequency_response(ss, omega := jf.plots.default_frequencies(ss))[0, 0])
-        below = np.nonzero(h < h[0] / np.sqrt(2.0))[0]  # -3 dB from the low-frequency gain
-        poles = ss.poles
-        report[name] = {
-            "linearised": not linear,
-            "poles_real_max_per_s": float(np.max(poles.real)),
-            "bandwidth_joint_rad_s": float(omega[below[0]]) if below.size else None,
-        }
-    first = next(iter(systems.values()))
-    jf.plots.plot_bode(systems, path, inputs=(0,), outputs=(0, first.C.shape[0] - 1),
-                       title="closed loop: joint reference r_joint [m] to joint and tip [m]")  # fmt: skip
-    return report
 
 
 def register(subparsers) -> None:

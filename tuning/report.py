@@ -198,3 +198,27 @@ def plot_sweep(
     fig.tight_layout()
     jf.io.atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
+
+
+def closed_loop_bode(controllers: dict[str, Any], plant: jf.Model, path: pathlib.Path) -> dict[str, Any]:
+    """Bode plot of each controller's closed loop on ``plant`` from the joint reference to the
+    joint and the tip (``jf.closed_loop_statespace``: exact for a law linear in the state, the
+    linearisation at zero error for a SMC); returns the closed-loop poles and bandwidth."""
+    systems, report = {}, {}
+    for name, ctrl in controllers.items():
+        linear = isinstance(ctrl, jf.LQR)
+        ss = jf.closed_loop_statespace(plant, ctrl)
+        label = name if linear else f"{name} (linearised at e = 0)"
+        systems[label] = ss
+        h = np.abs(jf.frequency_response(ss, omega := jf.plots.default_frequencies(ss))[0, 0])
+        below = np.nonzero(h < h[0] / np.sqrt(2.0))[0]  # -3 dB from the low-frequency gain
+        poles = ss.poles
+        report[name] = {
+            "linearised": not linear,
+            "poles_real_max_per_s": float(np.max(poles.real)),
+            "bandwidth_joint_rad_s": float(omega[below[0]]) if below.size else None,
+        }
+    first = next(iter(systems.values()))
+    jf.plots.plot_bode(systems, path, inputs=(0,), outputs=(0, first.C.shape[0] - 1),
+                       title="closed loop: joint reference r_joint [m] to joint and tip [m]")  # fmt: skip
+    return report

@@ -8,10 +8,10 @@ x = [theta, a, theta', a'], u = [u_m, u_p^1, ...], y = [L theta, phi_i(L) a_i]).
 table of a TOML file.
 """
 
+from ._model import MAX_ELEMENTS as MAX_ELEMENTS
 from ._model import Model as Model
 from ._model import build_model as build_model
 from ._params import LinkParams as LinkParams
-from ._rig import MAX_ELEMENTS as MAX_ELEMENTS
 from ._rig import Rig as Rig
 
 __all__ = ["MAX_ELEMENTS", "LinkParams", "Model", "Rig", "build_model"]

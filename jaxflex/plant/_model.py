@@ -25,7 +25,24 @@ import numpy as np
 from .._validation import check_shape
 from . import _fem
 from ._params import LinkParams
-from ._rig import MAX_ELEMENTS
+
+#: Largest number of beam elements (40 resolve omega_1 to 3e-9 already).
+MAX_ELEMENTS = 400
+
+
+def check_sizes(n_elements: int, n_modes: int) -> None:
+    """Raise ``ValueError`` unless 1 <= n_modes <= 4 and max(4, 2 n_modes) <= n_elements <= MAX_ELEMENTS."""
+    if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= 4:
+        raise ValueError(f"n_modes must be an integer from 1 to 4, got {n_modes!r}")
+    low = max(4, 2 * n_modes)
+    if (
+        not isinstance(n_elements, (int, np.integer))
+        or isinstance(n_elements, bool)
+        or not low <= n_elements <= MAX_ELEMENTS
+    ):
+        raise ValueError(
+            f"n_elements must be an integer from {low} to {MAX_ELEMENTS} (for n_modes={n_modes}), got {n_elements!r}"
+        )
 
 
 @jax.tree_util.register_dataclass
@@ -114,17 +131,7 @@ def build_model(
         >>> model = build_model(LinkParams.paper())
         >>> model.omega  # rad/s, about [84.86, 531.83]
     """
-    if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= 4:
-        raise ValueError(f"n_modes must be an integer from 1 to 4, got {n_modes!r}")
-    low = max(4, 2 * n_modes)
-    if (
-        not isinstance(n_elements, (int, np.integer))
-        or isinstance(n_elements, bool)
-        or not low <= n_elements <= MAX_ELEMENTS
-    ):
-        raise ValueError(
-            f"n_elements must be an integer from {low} to {MAX_ELEMENTS} (for n_modes={n_modes}), got {n_elements!r}"
-        )
+    check_sizes(n_elements, n_modes)
     if not isinstance(params, LinkParams):
         raise TypeError(f"params must be a LinkParams, got {type(params).__name__}")
     check_shape("LinkParams.xi", params.xi, (n_modes,))

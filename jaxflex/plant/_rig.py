@@ -30,10 +30,10 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from .. import io
+from ._model import MAX_ELEMENTS, build_model, check_sizes
 from ._params import LinkParams
 
-#: Largest number of beam elements (``build_model``'s bound; 40 resolve omega_1 to 3e-9 already).
-MAX_ELEMENTS = 400
 #: Flexible modes a model can keep.
 MODES_RANGE = (1, 4)
 
@@ -119,13 +119,7 @@ class Rig:
     def __post_init__(self) -> None:
         if not isinstance(self.params, LinkParams):
             raise TypeError(f"Rig.params must be a jaxflex.LinkParams, got {type(self.params).__name__}")
-        lo = max(4, 2 * self.n_modes)
-        if isinstance(self.n_elements, bool) or not isinstance(self.n_elements, (int, np.integer)):
-            raise ValueError(f"Rig.n_elements must be an integer, got {self.n_elements!r}")
-        if not lo <= self.n_elements <= MAX_ELEMENTS:
-            raise ValueError(
-                f"n_elements = {self.n_elements} is out of range [{lo}, {MAX_ELEMENTS}] (for n_modes = {self.n_modes})"
-            )
+        check_sizes(self.n_elements, self.n_modes)
         object.__setattr__(self, "n_elements", int(self.n_elements))
 
     @property
@@ -143,8 +137,6 @@ class Rig:
 
     def model(self):
         """The modal model of the rig (``jaxflex.build_model``)."""
-        from ._model import build_model
-
         return build_model(self.params, self.n_elements, self.n_modes, pzt_cross_stiffness=self.pzt_cross_stiffness)
 
     # -- tables -------------------------------------------------------------------------------
@@ -237,12 +229,7 @@ class Rig:
         the key for an invalid value.
         """
         path = pathlib.Path(path)
-        try:
-            text = path.read_bytes().decode("utf-8")
-        except OSError as exc:
-            raise ValueError(f"cannot read rig file {path}: {exc.strerror}") from None
-        except UnicodeDecodeError as exc:
-            raise ValueError(f"rig file {path} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        text = io.read_text(path, f"rig file {path}")
         try:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
@@ -290,7 +277,5 @@ class Rig:
                 lines.append(f"{text:<40} # {comment}")
         text = "\n".join(lines) + "\n"
         if path is not None:
-            from .. import io
-
             io.atomic_write_text(path, text)
         return text

@@ -153,17 +153,11 @@ def load_gains(path: pathlib.Path | None, n_channels: int):
 
     if path is None:
         return jf.SMCGains.paper(n_channels - 1), "paper"
+    if not pathlib.Path(path).exists():
+        raise ValueError(f"--gains: file {str(path)!r} not found")
+    text = jf.io.read_text(path, f"--gains: {str(path)!r}", ": give a JSON file")
     try:
-        data = json.loads(pathlib.Path(path).read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"--gains: file {str(path)!r} not found") from None
-    except OSError as exc:
-        raise ValueError(f"--gains: cannot read {str(path)!r}: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ValueError(
-            f"--gains: {str(path)!r} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}): "
-            "give a JSON file"
-        ) from None
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"--gains: {str(path)!r} is not JSON ({exc})") from None
     for where in (("tuned", "gains"), ("gains",), ()):
@@ -251,8 +245,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(
                 "give --config or --controller, not both: the controller file carries the plant it was designed on"
             )
-        from ..config import load_config
-        from ..export import note_unused_sections
+        from ..config import load_config, note_unused_sections
 
         cfg = load_config(args.config)
         note_unused_sections(cfg, "montecarlo", args.config)
