@@ -30,6 +30,8 @@ from ._integrate import check_step_size as check_step_size
 from ._integrate import closed_loop_jacobian as closed_loop_jacobian
 from ._integrate import max_stable_dt as max_stable_dt
 from ._integrate import simulate as simulate
+from ._integrate import simulate_jvp as simulate_jvp
+from ._integrate import trajectory_from_states as trajectory_from_states
 from ._metrics import Metrics as Metrics
 from ._metrics import Spec as Spec
 from ._metrics import final_error as final_error
@@ -126,6 +128,7 @@ __all__ = [
     "relative_degrees",
     "settle_time",
     "simulate",
+    "simulate_jvp",
     "slew",
     "slew_time",
     "sliding_surface",
@@ -133,5 +136,6 @@ __all__ = [
     "tip_deflection",
     "to_control",
     "to_statespace",
+    "trajectory_from_states",
     "trajectory_metrics",
 ]

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._recorders import Recorder, Store
+from ._trajectory import Trajectory
 from ._validation import check_model_finite, check_positive, check_shape, fmt, is_concrete
 from .plant import Model
 from .references import Reference, Setpoint, as_reference
@@ -77,7 +78,58 @@ class _Loop:
     command: Any
 
 
-def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, *, n_steps, record, unroll):
+def _narrow_matmul(M: jax.Array, X: jax.Array) -> jax.Array:
+    """M @ X for a narrow X (a state's few tangents) as a sum of outer products.
+
+    XLA fuses it into one loop; its dot of a 6 x 6 by 6 x 5 matrix on the CPU is a library
+    call that costs ~6x more inside the scan (a mat-vec is not: it stays a plain dot).
+    """
+    out = M[:, :1] * X[:1, :]
+    for k in range(1, M.shape[1]):
+        out = out + M[:, k : k + 1] * X[k : k + 1, :]
+    return out
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Tabulated(Reference):
+    """A reference's (r, r', r'') at one RK4 stage, evaluated ahead of the loop."""
+
+    values: tuple
+
+    def __call__(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        return self.values
+
+
+def _stage_times(n_steps: int, dt: jax.Array, dtype: Any) -> jax.Array:
+    """(n_steps, 3): each step's t, t + dt/2 and t + dt, computed as the loop computes them."""
+    t = jnp.arange(n_steps, dtype=jnp.int32).astype(dtype) * dt
+    return jnp.stack([t, t + 0.5 * dt, t + dt], axis=1)
+
+
+def _reference_table(reference, d_reference, n_steps, dt, dtype):
+    """The reference and its tangents at every stage time: ((r, r', r'') of shape (n_steps, 3,
+    n_out), the same with a tangent axis: (n_steps, n_tangents, 3, n_out))."""
+    times = _stage_times(n_steps, dt, dtype)
+
+    def at_stages(ref):
+        return jax.vmap(jax.vmap(ref))(times)
+
+    values = at_stages(reference)
+    d_values = jax.vmap(lambda d: jax.jvp(at_stages, (reference,), (d,))[1])(d_reference)
+    return values, tuple(jnp.moveaxis(d, 0, 1) for d in d_values)
+
+
+def n_tangents(tangents: Any) -> int:
+    """The number of tangent directions of ``(d_controller, d_reference)`` (their leading axis)."""
+    leaves = jax.tree_util.tree_leaves(tangents)
+    return int(leaves[0].shape[0]) if leaves else 0
+
+
+def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *, n_steps, record, unroll):
+    """The RK4 loop. With ``tangents`` = (d_controller, d_reference) (leading axis p) the state is
+    X = [x | dx_1 .. dx_p], shape (n_x, 1 + p): the forward sensitivities ride along in the same
+    stages, the controller differentiated by ``jax.jvp`` at each stage (``simulate_jvp``)."""
     A_p, B_p = plant.A, plant.B
     dtype = x0.dtype
 
@@ -87,49 +139,96 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, *, n_steps, 
     def command(i, x):
         return controller(i.astype(dtype) * dt, measured(i, x), reference)
 
-    def rhs(t, x, nz):
+    def rhs(t, x, nz, stage):
         u, _ = controller(t, x if nz is None else x + nz, reference)
         # Plain dots: under vmap each becomes one (n, k) x (k, B) matrix product per stage.
         xdot = A_p @ x + B_p @ jnp.clip(u, -u_limit, u_limit)
         return (xdot if b_w is None else xdot + b_w), u
 
-    def rk4(i, x):
+    table = None
+    if tangents is not None:
+        d_controller, d_reference = tangents
+        if getattr(controller, "reference_at_t", False) and not isinstance(reference, Setpoint):
+            table = _reference_table(reference, d_reference, n_steps, dt, dtype)
+
+        def rhs(t, X, nz, stage):  # the sensitivity form of the same right-hand side
+            x, S = X[:, 0], X[:, 1:]
+            if stage is None:
+                ref, d_ref = reference, d_reference
+            else:
+                ref, d_ref = _Tabulated(stage[0]), _Tabulated(stage[1])
+
+            def law(c, r, z):
+                u = c(t, z if nz is None else z + nz, r)[0]
+                return jnp.clip(u, -u_limit, u_limit), u
+
+            def one(dc, dr, dx):
+                return jax.jvp(law, (controller, ref, x), (dc, dr, dx))
+
+            (u_app, u), (du_app, _) = jax.vmap(one, in_axes=(0, 0, 1), out_axes=((None, None), (1, 1)))(
+                d_controller, d_ref, S
+            )
+            Xdot = _narrow_matmul(A_p, X) + _narrow_matmul(B_p, jnp.concatenate([u_app[:, None], du_app], axis=1))
+            if b_w is not None:
+                Xdot = Xdot.at[:, 0].add(b_w)
+            return Xdot, u
+
+    def rk4(i, x, row):
         t = i.astype(dtype) * dt
-        nz = None if noise is None else noise.at(i, x.shape, dtype)
-        k1, u = rhs(t, x, nz)
-        k2, _ = rhs(t + 0.5 * dt, x + 0.5 * dt * k1, nz)
-        k3, _ = rhs(t + 0.5 * dt, x + 0.5 * dt * k2, nz)
-        k4, _ = rhs(t + dt, x + dt * k3, nz)
+        nz = None if noise is None else noise.at(i, x.shape[:1], dtype)
+
+        def stage(k):
+            if row is None:
+                return None
+            values, d_values = row
+            return tuple(v[k] for v in values), tuple(d[:, k] for d in d_values)
+
+        k1, u = rhs(t, x, nz, stage(0))
+        k2, _ = rhs(t + 0.5 * dt, x + 0.5 * dt * k1, nz, stage(1))
+        k3, _ = rhs(t + 0.5 * dt, x + 0.5 * dt * k2, nz, stage(1))
+        k4, _ = rhs(t + dt, x + dt * k3, nz, stage(2))
         return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), u
 
     loop = _Loop(plant.C, reference, dt, n_steps, x0, u_limit, command)
 
-    def step(carry, i):
+    def step(carry, inp):
         x, rc = carry
-        x_new, u = rk4(i, x)
-        return (x_new, record.update(loop, rc, i, x, x_new, u)), None
+        i, row = inp if table is not None else (inp, None)
+        x_new, u = rk4(i, x, row)
+        if tangents is None:
+            rc = record.update(loop, rc, i, x, x_new, u)
+        return (x_new, rc), None
 
     carry0 = (x0, record.init(loop))
+    if tangents is not None:
+        carry0 = (jnp.concatenate([x0[:, None], jnp.zeros((x0.shape[0], n_tangents(tangents)), dtype)], axis=1), ())
     steps = jnp.arange(n_steps, dtype=jnp.int32)
+    inputs = steps if table is None else (steps, table)
     every = record.every
     if every is None:
-        (x, rc), _ = jax.lax.scan(step, carry0, steps, unroll=unroll)
+        (x, rc), _ = jax.lax.scan(step, carry0, inputs, unroll=unroll)
         emitted = None
     elif every == 1:  # one flat loop: a nested scan of length 1 costs ~2x per step
 
-        def flat(carry, i):
-            carry, _ = step(carry, i)
+        def flat(carry, inp):
+            carry, _ = step(carry, inp)
             return carry, record.emit(loop, carry[1], carry[0])
 
-        (x, rc), emitted = jax.lax.scan(flat, carry0, steps, unroll=unroll)
+        (x, rc), emitted = jax.lax.scan(flat, carry0, inputs, unroll=unroll)
     else:
 
-        def block(carry, idx):
-            carry, _ = jax.lax.scan(step, carry, idx, unroll=unroll)
+        def block(carry, inp):
+            carry, _ = jax.lax.scan(step, carry, inp, unroll=unroll)
             return carry, record.emit(loop, carry[1], carry[0])
 
-        (x, rc), emitted = jax.lax.scan(block, carry0, steps.reshape(n_steps // every, every))
-    return record.finish(loop, rc, x, emitted)
+        blocks = jax.tree_util.tree_map(lambda a: a.reshape(n_steps // every, every, *a.shape[1:]), inputs)
+        (x, rc), emitted = jax.lax.scan(block, carry0, blocks)
+    if tangents is None:
+        return record.finish(loop, rc, x, emitted)
+    # emitted: (n_saved - 1, n_x, 1 + p); the tangents of x0 are zero.
+    traj = record.finish(loop, rc, x[:, 0], emitted[:, :, 0])
+    dx = jnp.moveaxis(emitted[:, :, 1:], 2, 0)
+    return traj, jnp.concatenate([jnp.zeros_like(dx[:, :1]), dx], axis=1)
 
 
 _run_jit = jax.jit(_run, static_argnames=("n_steps", "record", "unroll"))
@@ -333,6 +432,12 @@ def simulate(
         >>> ctrl = DecoupledSMC.build(model, SMCGains.paper())
         >>> traj = simulate(model, ctrl, jnp.array([1.1 * jnp.pi / 4, 0.0, 0.0]), t_final=2.0, dt=1e-4)
     """
+    n_steps, record = _recorder(t_final, dt, record, save_every, unroll)
+    args = _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise)
+    return _run_jit(*args, None, n_steps=n_steps, record=record, unroll=int(unroll))
+
+
+def _recorder(t_final: Any, dt: Any, record: Any, save_every: Any, unroll: Any) -> tuple[int, Recorder]:
     n_steps = _steps(t_final, dt)
     if record is not None and save_every is not None:
         raise ValueError("give record= or save_every=, not both")
@@ -345,6 +450,11 @@ def simulate(
     record.check(n_steps)
     if not isinstance(unroll, (int, np.integer)) or unroll < 1:
         raise ValueError(f"unroll must be a positive integer, got {unroll!r}")
+    return n_steps, record
+
+
+def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise) -> tuple:
+    """``simulate``'s checks of its inputs; the positional arguments of the loop (``_run``)."""
     if not isinstance(plant, Model):
         raise TypeError(f"plant must be a jaxflex.Model (build_model), got {type(plant).__name__}")
     if not callable(controller):
@@ -378,16 +488,102 @@ def simulate(
         check_model_finite(plant, "the plant")
         check_step_size(plant, controller, float(dt), u_limit_given)
 
-    return _run_jit(
-        plant,
-        controller,
-        reference,
-        x0,
-        u_limit,
-        jnp.asarray(dt, dtype=dtype),
-        b_w,
-        noise,
-        n_steps=n_steps,
-        record=record,
-        unroll=int(unroll),
-    )
+    return plant, controller, reference, x0, u_limit, jnp.asarray(dt, dtype=dtype), b_w, noise
+
+
+def _check_tangents(name: str, tangent: Any, primal: Any, p: int) -> None:
+    """Every leaf of ``tangent`` must be the matching leaf of ``primal`` with a leading axis of p."""
+    t_leaves, t_tree = jax.tree_util.tree_flatten(tangent)
+    p_leaves, p_tree = jax.tree_util.tree_flatten(primal)
+    if t_tree != p_tree:
+        raise ValueError(f"tangents: {name} must have the structure of the {name} ({p_tree}), got {t_tree}")
+    for t, v in zip(t_leaves, p_leaves):
+        if jnp.shape(t) != (p, *jnp.shape(v)):
+            raise ValueError(
+                f"tangents: every {name} leaf needs shape (n_tangents, *leaf.shape) = {(p, *jnp.shape(v))}, "
+                f"got {jnp.shape(t)}"
+            )
+
+
+def simulate_jvp(
+    plant: Model,
+    controller: Any,
+    reference: Any,
+    tangents: tuple[Any, Any],
+    *,
+    t_final: float,
+    dt: float,
+    x0: Any = None,
+    u_limit: Any = None,
+    disturbance: Any = None,
+    noise: SensorNoise | None = None,
+    save_every: int | None = None,
+    unroll: int = 1,
+) -> tuple[Trajectory, jax.Array]:
+    """``simulate`` and the forward sensitivities of its stored states, in one RK4 loop.
+
+    ``tangents = (d_controller, d_reference)``: p directions in the controller's and the
+    reference's leaves, pytrees of their structure whose leaves carry a leading axis of p
+    (for the tuner: ``jax.jvp`` of its parameter map along each basis vector). Each RK4
+    stage carries X = [x | dx_1 .. dx_p]: the controller is differentiated there by
+    ``jax.jvp`` (vmapped over the p directions), the plant's products act on all columns at
+    once. For a few directions this is the cheapest derivative of a whole run (no stored
+    residuals, no reverse pass); ``tuning``'s forward-mode gradient is built on it.
+
+    For a controller whose ``reference_at_t`` is true (every built-in law: it reads the
+    reference at its own ``t`` only) the reference and its tangents are evaluated at every
+    stage time ahead of the loop, vectorised, instead of inside it.
+
+    Returns:
+        (trajectory, dx): ``simulate``'s ``Trajectory`` (``Store(save_every)``) and dx of
+        shape (p, n_saved, n_states), dx[j] the derivative of ``trajectory.x`` along
+        direction j (zero at t = 0: x0 is not differentiated). The states equal
+        ``simulate``'s to round-off; the plant, x0, u_limit, the disturbance and the noise
+        are held fixed.
+    """
+    n_steps, record = _recorder(t_final, dt, None, save_every, unroll)
+    args = _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise)
+    reference = args[2]
+    if not (isinstance(tangents, (tuple, list)) and len(tangents) == 2):
+        raise ValueError("tangents must be a pair (d_controller, d_reference)")
+    d_controller, d_reference = tangents
+    if isinstance(d_reference, (jax.Array, np.ndarray)) and isinstance(reference, Setpoint):
+        d_reference = Setpoint(jnp.asarray(d_reference, dtype=args[3].dtype))
+    p = n_tangents((d_controller, d_reference))
+    if p < 1:
+        raise ValueError("tangents: give at least one direction (a leading axis of length >= 1)")
+    _check_tangents("controller", d_controller, controller, p)
+    _check_tangents("reference", d_reference, reference, p)
+    return _run_jit(*args, (d_controller, d_reference), n_steps=n_steps, record=record, unroll=int(unroll))
+
+
+def trajectory_from_states(
+    plant: Model,
+    controller: Any,
+    reference: Any,
+    xs: jax.Array,
+    *,
+    dt: Any,
+    save_every: int = 1,
+    u_limit: Any = None,
+    noise: SensorNoise | None = None,
+) -> Trajectory:
+    """The ``Trajectory`` that ``simulate`` returns, rebuilt from its stored states ``xs``.
+
+    ``xs`` of shape (n_saved, n_states), stored every ``save_every`` steps of ``dt`` [s] from
+    t = 0; the commands, outputs and the reference are evaluated as ``simulate`` evaluates
+    them. Pure JAX and differentiable in every argument: with ``simulate_jvp`` it gives a
+    cost of a run as a function of (parameters, states), whose reverse pass over the stored
+    samples is cheap next to one through the RK4 loop.
+    """
+    dtype = xs.dtype
+    reference = as_reference(reference, dtype)
+    u_limit = _as_limit(u_limit, plant.n_inputs, dtype)
+    dt = jnp.asarray(dt, dtype=dtype)
+
+    def command(i, x):
+        measured = x if noise is None else x + noise.at(i, x.shape, dtype)
+        return controller(i.astype(dtype) * dt, measured, reference)
+
+    loop = _Loop(plant.C, reference, dt, (xs.shape[0] - 1) * int(save_every), xs[0], u_limit, command)
+    return Store(int(save_every)).finish(loop, (), xs[-1], xs[1:])

@@ -7,6 +7,7 @@ Built only on jaxflex's public API (``import jaxflex as jf``). The pass criteria
 from jaxflex import Spec as Spec
 
 from . import export as export
+from . import gradient as gradient
 from . import structures as structures
 from .cost import CostTerms as CostTerms
 from .cost import Evaluation as Evaluation
@@ -14,6 +15,7 @@ from .cost import aggregate as aggregate
 from .cost import cost_terms as cost_terms
 from .cost import evaluate as evaluate
 from .cost import evaluate_batch_plants as evaluate_batch_plants
+from .cost import evaluate_trajectory as evaluate_trajectory
 from .cost import simulate_response as simulate_response
 from .cost import soft_settle_time as soft_settle_time
 from .cost import total_cost as total_cost

@@ -170,6 +170,8 @@ def _run_tune(args: argparse.Namespace) -> int:
         kwargs["iterations"] = args.iterations
     if args.optimizer is not None:
         kwargs["optimizer"] = args.optimizer
+    if args.gradient is not None:
+        kwargs["gradient"] = args.gradient
     if args.tune_eps:
         kwargs["tune_eps"] = True
     structure = args.controller or cfg["problem"]["controller"]
@@ -540,6 +542,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("--iterations", type=non_negative_int, help="override tuner.iterations")
     p.add_argument("--optimizer", choices=("adam", "lbfgs"), help="override tuner.optimizer")
+    p.add_argument(
+        "--gradient",
+        choices=("auto", "forward", "reverse"),
+        help="override tuner.gradient: auto (default: forward sensitivities for <= 4 parameters on one plant), "
+        "forward or reverse; the same gradient to round-off",
+    )
     p.add_argument("--tune-eps", action="store_true", help="also tune each channel's switching rate k/eps")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     r = p.add_argument_group("robust tuning")

@@ -147,6 +147,7 @@ def schema(n_modes: int = N_MODES, n_patches: int | None = None) -> dict[str, di
         },
         "tuner": {
             "optimizer": (_choice(("adam", "lbfgs")), "adam"),
+            "gradient": (_choice(("auto", "forward", "reverse")), "auto"),
             "iterations": (_num(0, 100000, integer=True), 150),
             "learning_rate": (_num(0.0, 10.0, lo_open=True), 0.3),
             "lr_decay": (_num(0.0, 1.0, lo_open=True), 0.97),
@@ -364,6 +365,7 @@ def tuner_kwargs(cfg: dict) -> dict:
     return {
         "iterations": t["iterations"],
         "optimizer": t["optimizer"],
+        "gradient": t["gradient"],
         "learning_rate": t["learning_rate"],
         "lr_decay": t["lr_decay"],
         "free_lam": t["free_lam"],

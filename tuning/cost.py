@@ -218,6 +218,12 @@ def evaluate(
     never settled); ``feasible`` means every commanded voltage within its limit.
     """
     traj = simulate_response(problem, controller, plant, reference)
+    return evaluate_trajectory(problem, traj, reference)
+
+
+def evaluate_trajectory(problem: TuningProblem, traj: jf.Trajectory, reference: Any = None) -> Evaluation:
+    """``evaluate`` of a response already simulated (``traj``: ``simulate_response``'s, or
+    ``jf.trajectory_from_states`` of its states); ``reference`` is the one it tracked."""
     slew = fixed_slew(problem, reference)
     slew = jf.slew(traj) if slew is None else slew
     terms = cost_terms(problem, traj, slew)

@@ -27,6 +27,7 @@ import numpy as np
 import optax
 
 from .cost import Evaluation, evaluate
+from .gradient import forward_value_and_grad, resolve_gradient
 from .problem import TuningProblem
 from .space import Space, get_path, smc_gains
 
@@ -90,6 +91,8 @@ class Stepper:
         risk, cvar_alpha, chunk_size: the robust cost's settings.
         evaluate_fn: ``(problem, controller, plant, reference) -> Evaluation`` for one plant
             (default ``tuning.cost.evaluate``).
+        gradient: ``"auto"`` (default), ``"forward"`` or ``"reverse"``: how the step
+            differentiates the cost (``tuning.gradient``; the same gradient to round-off).
     """
 
     def __init__(
@@ -105,12 +108,16 @@ class Stepper:
         cvar_alpha: float = 0.9,
         chunk_size: int = 8,
         evaluate_fn: Callable[..., Evaluation] | None = None,
+        gradient: str = "auto",
     ):
         self.problem, self.space, self.plants = problem, space, plants
         self.optimizer = optimizer
         self.opt = make_optimizer(optimizer, learning_rate, lr_decay)
         self.risk, self.cvar_alpha, self.chunk_size = risk, cvar_alpha, int(chunk_size)
         self.evaluate_fn = evaluate if evaluate_fn is None else evaluate_fn
+        self.gradient = resolve_gradient(
+            gradient, space.n_params, robust=plants is not None, custom_cost=self.evaluate_fn is not evaluate
+        )
         self.traces = 0
         self._jit = jax.jit(self._step)
 
@@ -136,7 +143,10 @@ class Stepper:
 
     def _step(self, theta, opt_state, scale, plants) -> StepOutput:
         self.traces += 1  # runs only while JAX traces: one trace per compilation
-        (value, (ev, controller, reference)), grad = jax.value_and_grad(self.value, has_aux=True)(theta, plants)
+        if self.gradient == "forward":
+            (value, (ev, controller, reference)), grad = forward_value_and_grad(self.problem, self.space, theta)
+        else:
+            (value, (ev, controller, reference)), grad = jax.value_and_grad(self.value, has_aux=True)(theta, plants)
         ok = jnp.isfinite(value) & jnp.all(jnp.isfinite(grad))
         safe_grad = jnp.where(ok, grad, 0.0)
         if self.optimizer == "lbfgs":

@@ -41,6 +41,7 @@ import jaxflex as jf
 
 from .checkpoint import Checkpointer, fingerprint
 from .cost import RISKS, Evaluation, evaluate
+from .gradient import check_gradient
 from .problem import TuningProblem
 from .space import Space, as_controller, gain_space, smc_gains
 from .step import OPTIMIZERS, NonFiniteStart, Stepper, TunerState, advance, init_state
@@ -169,7 +170,7 @@ def _resolve_space(problem: TuningProblem, space: Any, smc: dict) -> Space:
 
 def _check_settings(
     iterations, learning_rate, lr_decay, risk, cvar_alpha, chunk_size, plants, evaluate_fn, checkpoint_every,
-    resume, checkpoint_path, optimizer, max_retries,
+    resume, checkpoint_path, optimizer, max_retries, gradient="auto",
 ) -> None:  # fmt: skip
     if not isinstance(iterations, (int, np.integer)) or isinstance(iterations, bool) or iterations < 0:
         raise ValueError(f"tuner.iterations must be a non-negative integer, got {iterations!r}")
@@ -195,6 +196,7 @@ def _check_settings(
         raise ValueError(f"tuner.checkpoint_every must be a positive integer, got {checkpoint_every!r}")
     if resume and checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
+    check_gradient(gradient)
 
 
 def _progress_text(rec: dict) -> str:
@@ -282,6 +284,7 @@ def tune(
     tune_eps: bool | None = None,
     lam_bounds: tuple[float, float] | None = None,
     k_span: float | None = None,
+    gradient: str = "auto",
 ) -> TuneResult:
     """Tune the controller (and reference) leaves of ``space`` by gradient descent on the closed-loop cost.
 
@@ -310,6 +313,10 @@ def tune(
         free_lam, free_k, tune_eps, lam_bounds, k_span: the ``gain_space`` settings of a SMC
             controller, used when ``space`` is None (defaults: all λ and k free, ε by the
             problem's rule, λ in [1e-3, rate_limit], k within a factor 1e6).
+        gradient: how each step differentiates the cost: ``"auto"`` (default: forward
+            sensitivities for up to ``tuning.gradient.FORWARD_MAX_PARAMS`` parameters on one
+            plant, reverse mode otherwise), ``"forward"`` or ``"reverse"``; the same
+            gradient to round-off (``tuning.gradient``).
 
     Returns:
         A ``TuneResult``; ``result.summary`` re-simulates the initial and tuned pairs.
@@ -324,7 +331,7 @@ def tune(
     problem.validate()
     _check_settings(
         iterations, learning_rate, lr_decay, risk, cvar_alpha, chunk_size, plants, evaluate_fn, checkpoint_every,
-        resume, checkpoint_path, optimizer, max_retries,
+        resume, checkpoint_path, optimizer, max_retries, gradient,
     )  # fmt: skip
     smc = {"free_lam": free_lam, "free_k": free_k, "tune_eps": tune_eps, "lam_bounds": lam_bounds, "k_span": k_span}
     space = _resolve_space(problem, space, smc)
@@ -335,7 +342,7 @@ def tune(
     jf.check_step_size(problem.model, initial_controller, float(problem.dt), u_limit)
     stepper = Stepper(
         problem, space, optimizer=optimizer, learning_rate=learning_rate, lr_decay=lr_decay, plants=plants,
-        risk=risk, cvar_alpha=cvar_alpha, chunk_size=chunk_size, evaluate_fn=evaluate_fn,
+        risk=risk, cvar_alpha=cvar_alpha, chunk_size=chunk_size, evaluate_fn=evaluate_fn, gradient=gradient,
     )  # fmt: skip
     settings = {"optimizer": optimizer, "learning_rate": learning_rate, "lr_decay": lr_decay, "risk": risk}
     settings["cvar_alpha"] = cvar_alpha

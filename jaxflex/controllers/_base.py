@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 
@@ -16,6 +16,11 @@ class Controller:
     voltages ``u`` of shape (n_inputs,) [V] and ``aux``, a pytree of what the law exposes
     (stored per sample in ``Trajectory.aux``; return ``()`` for nothing).
     """
+
+    reference_at_t: ClassVar[bool] = False
+    """True when the law reads ``reference`` at its own ``t`` only (never ahead or behind):
+    ``simulate_jvp`` may then evaluate the reference at every RK4 stage ahead of the loop.
+    A law that previews the reference leaves it False (the default)."""
 
     def __call__(self, t: jax.Array, x: jax.Array, reference: Any) -> tuple[jax.Array, Any]:
         # The protocol's one required method: a subclass is the control law.

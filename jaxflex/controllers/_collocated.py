@@ -24,7 +24,7 @@ modes, within their own voltage authority, and the motor ignores them.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -79,6 +79,8 @@ class CollocatedSMC(Controller):
     Build it with ``CollocatedSMC.build(model, gains)``; ``aux`` is the joint's sliding
     surface, shape (1,).
     """
+
+    reference_at_t: ClassVar[bool] = True  # reads the reference at its own t only
 
     gains: SMCGains
     inertia: jax.Array
@@ -156,6 +158,8 @@ class PartialSMC(Controller):
     Build it with ``PartialSMC.build(model, gains)``; ``aux`` is every channel's sliding
     surface, shape (n_outputs,).
     """
+
+    reference_at_t: ClassVar[bool] = True  # reads the reference at its own t only
 
     gains: SMCGains
     inertia: jax.Array

@@ -10,7 +10,7 @@ On the nominal model every channel is then y_i'' = v_i.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,8 @@ class DecoupledSMC(Controller):
 
     Build it with ``DecoupledSMC.build(model, gains)``.
     """
+
+    reference_at_t: ClassVar[bool] = True  # reads the reference at its own t only
 
     gains: SMCGains
     feedback: jax.Array

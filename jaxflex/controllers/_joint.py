@@ -11,7 +11,7 @@ The law feeds back the modal coordinates (through C_1 A^2 x).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +40,8 @@ class JointLinearisedSMC(Controller):
     Build it with ``JointLinearisedSMC.build(model, gains)``; ``aux`` is the joint's
     sliding surface, shape (1,).
     """
+
+    reference_at_t: ClassVar[bool] = True  # reads the reference at its own t only
 
     gains: SMCGains
     feedback: jax.Array

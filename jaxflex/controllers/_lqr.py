@@ -15,7 +15,7 @@ Q_ii = 1 / x_max,i^2 and R_jj = 1 / u_max,j^2 (``bryson_weights``).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -96,6 +96,8 @@ class LQR(Controller):
         ...                                       t_final=0.3, dt=1e-3).y[:, 0] ** 2)
         >>> jax.grad(cost)(ctrl.log_q)
     """
+
+    reference_at_t: ClassVar[bool] = True  # reads the reference at its own t only
 
     K: jax.Array
     log_q: jax.Array
