@@ -108,16 +108,15 @@ def _stage_times(n_steps: int, dt: jax.Array, dtype: Any) -> jax.Array:
 
 
 def _reference_table(reference, d_reference, n_steps, dt, dtype):
-    """The reference and its tangents at every stage time: ((r, r', r'') of shape (n_steps, 3,
-    n_out), the same with a tangent axis: (n_steps, n_tangents, 3, n_out))."""
+    """The reference at every stage time, shape (n_steps, 3 stage times, 3 (r, r', r''), n_out),
+    and its tangents, shape (n_tangents, n_steps, 3, 3, n_out) (the loop slices both at its step:
+    moving the tangent axis behind the steps would cost more than the evaluation)."""
     times = _stage_times(n_steps, dt, dtype)
 
     def at_stages(ref):
-        return jax.vmap(jax.vmap(ref))(times)
+        return jnp.stack(jax.vmap(jax.vmap(ref))(times), axis=2)
 
-    values = at_stages(reference)
-    d_values = jax.vmap(lambda d: jax.jvp(at_stages, (reference,), (d,))[1])(d_reference)
-    return values, tuple(jnp.moveaxis(d, 0, 1) for d in d_values)
+    return at_stages(reference), jax.vmap(lambda d: jax.jvp(at_stages, (reference,), (d,))[1])(d_reference)
 
 
 def n_tangents(tangents: Any) -> int:
@@ -159,19 +158,20 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
                 ref, d_ref = _Tabulated(stage[0]), _Tabulated(stage[1])
 
             def law(c, r, z):
-                u = c(t, z if nz is None else z + nz, r)[0]
-                return jnp.clip(u, -u_limit, u_limit), u
+                return c(t, z if nz is None else z + nz, r)[0]
 
             def one(dc, dr, dx):
                 return jax.jvp(law, (controller, ref, x), (dc, dr, dx))
 
-            (u_app, u), (du_app, _) = jax.vmap(one, in_axes=(0, 0, 1), out_axes=((None, None), (1, 1)))(
-                d_controller, d_ref, S
-            )
+            u, du = jax.vmap(one, in_axes=(0, 0, 1), out_axes=(None, 1))(d_controller, d_ref, S)
+            # The saturation's derivative: 1 inside the limits, 0 outside (jnp.clip's own rule, which
+            # differs only where u equals a limit exactly, costs three more fusions per stage).
+            u_app = jnp.clip(u, -u_limit, u_limit)
+            du_app = jnp.where((jnp.abs(u) <= u_limit)[:, None], du, 0.0)
             Xdot = _narrow_matmul(A_p, X) + _narrow_matmul(B_p, jnp.concatenate([u_app[:, None], du_app], axis=1))
             if b_w is not None:
                 Xdot = Xdot.at[:, 0].add(b_w)
-            return Xdot, u
+            return Xdot, u_app  # (the recorder of a sensitivity run stores states only)
 
     def rk4(i, x, row):
         t = i.astype(dtype) * dt
@@ -181,7 +181,7 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
             if row is None:
                 return None
             values, d_values = row
-            return tuple(v[k] for v in values), tuple(d[:, k] for d in d_values)
+            return tuple(values[k, j] for j in range(3)), tuple(d_values[:, k, j] for j in range(3))
 
         k1, u = rhs(t, x, nz, stage(0))
         k2, _ = rhs(t + 0.5 * dt, x + 0.5 * dt * k1, nz, stage(1))
@@ -191,9 +191,11 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
 
     loop = _Loop(plant.C, reference, dt, n_steps, x0, u_limit, command)
 
-    def step(carry, inp):
+    def step(carry, i):
         x, rc = carry
-        i, row = inp if table is not None else (inp, None)
+        row = None
+        if table is not None:
+            row = (table[0][i], jax.lax.dynamic_index_in_dim(table[1], i, axis=1, keepdims=False))
         x_new, u = rk4(i, x, row)
         if tangents is None:
             rc = record.update(loop, rc, i, x, x_new, u)
@@ -203,26 +205,24 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
     if tangents is not None:
         carry0 = (jnp.concatenate([x0[:, None], jnp.zeros((x0.shape[0], n_tangents(tangents)), dtype)], axis=1), ())
     steps = jnp.arange(n_steps, dtype=jnp.int32)
-    inputs = steps if table is None else (steps, table)
     every = record.every
     if every is None:
-        (x, rc), _ = jax.lax.scan(step, carry0, inputs, unroll=unroll)
+        (x, rc), _ = jax.lax.scan(step, carry0, steps, unroll=unroll)
         emitted = None
     elif every == 1:  # one flat loop: a nested scan of length 1 costs ~2x per step
 
-        def flat(carry, inp):
-            carry, _ = step(carry, inp)
+        def flat(carry, i):
+            carry, _ = step(carry, i)
             return carry, record.emit(loop, carry[1], carry[0])
 
-        (x, rc), emitted = jax.lax.scan(flat, carry0, inputs, unroll=unroll)
+        (x, rc), emitted = jax.lax.scan(flat, carry0, steps, unroll=unroll)
     else:
 
-        def block(carry, inp):
-            carry, _ = jax.lax.scan(step, carry, inp, unroll=unroll)
+        def block(carry, idx):
+            carry, _ = jax.lax.scan(step, carry, idx, unroll=unroll)
             return carry, record.emit(loop, carry[1], carry[0])
 
-        blocks = jax.tree_util.tree_map(lambda a: a.reshape(n_steps // every, every, *a.shape[1:]), inputs)
-        (x, rc), emitted = jax.lax.scan(block, carry0, blocks)
+        (x, rc), emitted = jax.lax.scan(block, carry0, steps.reshape(n_steps // every, every))
     if tangents is None:
         return record.finish(loop, rc, x, emitted)
     # emitted: (n_saved - 1, n_x, 1 + p); the tangents of x0 are zero.
