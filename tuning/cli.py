@@ -85,6 +85,7 @@ def _history_record(result, s: dict) -> dict:
         "n_simulations": result.n_simulations,
         "n_rejected": result.n_rejected,
         "compilations": result.compilations,
+        "gradient": result.gradient,
         "stopped": result.stopped,
         "tuned_feasible": s["tuned"]["feasible"],
         "history": result.history,
@@ -161,6 +162,9 @@ def _inputs(problem) -> list[str]:
     return ["motor"] + [f"pzt{i + 1}" for i in range(problem.model.n_inputs - 1)]
 
 
+_DIFFERENTIATED = {"forward": "forward sensitivities", "reverse": "reverse pass"}
+
+
 def _run_tune(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     _check_robust_args(args)
@@ -207,7 +211,7 @@ def _run_tune(args: argparse.Namespace) -> int:
     start = "paper gains" if paper and not any(k.startswith("initial.") for k in cfg["given"]) else "start"
     print(format_table({start: s["initial"], "tuned": s["tuned"]}, problem.limits))
     print(
-        f"closed-loop simulations: {result.n_simulations} (each with its reverse pass), "
+        f"closed-loop simulations: {result.n_simulations} (each with its {_DIFFERENTIATED[result.gradient]}), "
         f"rejected steps: {result.n_rejected}, compilations of the step: {result.compilations}"
     )
     if not s["tuned"]["feasible"]:

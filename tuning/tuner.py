@@ -57,13 +57,15 @@ class TuneResult:
         history: one dict per iteration (cost, terms, peak voltages, settle time, gains, ...).
         summary: ``{"initial": ..., "tuned": ...}`` re-simulated at ``problem.dt`` with the
             public ``jf.simulate`` (see ``summarize``), plus ``iterations`` and ``wall_time_s``.
-        n_simulations: closed-loop simulations run (each with its reverse pass), rejected
-            steps and line-search trials included.
+        n_simulations: closed-loop simulations run (each differentiated: forward
+            sensitivities or a reverse pass, ``gradient``), rejected steps and line-search
+            trials included.
         n_rejected: steps rejected for a non-finite cost or gradient.
         compilations: traces of the jitted step (1 unless shapes changed).
         space: the ``Space`` searched.
         stopped: why the loop ended (``"iterations"``, ``"rejections"``).
         state: the final ``TunerState``.
+        gradient: how the steps differentiated the cost (``"forward"`` or ``"reverse"``).
     """
 
     controller: Any
@@ -78,6 +80,7 @@ class TuneResult:
     space: Space
     stopped: str
     state: TunerState | None = None
+    gradient: str = "reverse"
 
     @property
     def gains(self) -> jf.SMCGains | None:
@@ -378,4 +381,5 @@ def tune(
         space=space,
         stopped=stopped,
         state=state,
+        gradient=stepper.gradient,
     )
