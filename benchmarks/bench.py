@@ -1,28 +1,35 @@
 """Benchmarks: jaxflex against what a user would pick instead, and against the compiled-loop limit.
 
-``jaxflex bench [--quick] [--out DIR] [--compare OLD/bench.json]`` times, with a warm-up, repeated
-runs and medians, the paper's closed loop (``jf.DecoupledSMC`` with ``tanh`` switching, RK4 with the
-controller at every stage):
+``jaxflex bench [--quick] [--out DIR] [--rows ...] [--compare OLD/bench.json]`` times, with a warm-up,
+repeated runs and medians, the paper's closed loop (``jf.DecoupledSMC`` with ``tanh`` switching, RK4
+with the controller at every stage):
 
 1. one simulation (2 s at dt = 1e-4, 20 000 steps): ``jaxflex.simulate`` under ``jit`` (compile
-   time apart) against scipy ``solve_ivp`` on the same right-hand side, a plain numpy RK4 loop,
-   python-control (``nlsys`` plant and controller, ``interconnect``, ``input_output_response``) and
-   an allocation-free numba RK4 loop of the same arithmetic;
+   time apart) and through its public call (``save_every`` 1 and 100) against the allocation-free
+   numba RK4 loop of the same arithmetic (``benchmarks.numba_rk4``), diffrax (``benchmarks.diffrax_loop``:
+   the same vector field with the classical RK4 at the same dt, and adaptive Tsit5), scipy
+   ``solve_ivp`` on the same right-hand side, a plain numpy RK4 loop and python-control (``nlsys``
+   plant and controller, ``interconnect``, ``input_output_response``);
 2. batches of simulations with different gains: ``vmap`` of ``jaxflex.simulate`` over a batch of
    controllers (on one device, and sharded over the CPU cores when JAX sees several) against the
-   numba loop under ``prange``;
+   numba loop under ``prange`` and ``vmap`` of the diffrax solves (on the largest batch <= 512);
 3. ``value_and_grad`` of the default tuning cost (``tuning.cost.evaluate`` through the tuner's
    space, ``tuning.gain_space``) against one forward simulation of the same horizon and against
-   central finite differences of all its parameters;
+   central finite differences of all its parameters; and a like-for-like pair, jaxflex against
+   diffrax's RK4 (default adjoint), of the forward and ``value_and_grad`` of one final-state quantity;
 4. a Monte Carlo study (``tuning.monte_carlo``) including the per-sample model builds;
-5. the default tuner (``jaxflex tune --out DIR --quiet``) end to end, in a fresh process.
+5. the default tuner (``jaxflex tune --out DIR --quiet``) end to end, in a fresh process;
+6. ``precision``: the work-precision study (``benchmarks.work_precision``): every simulator's
+   time against its error in y over a sweep of its dt or rtol, the times at equal accuracy and
+   ``DIR/work_precision.png``.
 
-Every JAX row runs on jaxflex's one RK4 loop (``jaxflex.simulate``); the numpy, numba, scipy and
-python-control entries are those libraries' own loops. Every row checks that its implementations
-agree on the final state (or gradient) and writes the raw numbers, the checks and the machine to
-``DIR/bench.json``; a failed check makes ``jaxflex bench`` exit with 1. The baselines (scipy,
-numba, python-control) come from the optional ``bench`` extra and are imported only inside the
-functions that use them; ``--no-baselines`` runs the jaxflex rows alone.
+Every JAX row runs on jaxflex's one RK4 loop (``jaxflex.simulate``); the numpy, numba, scipy,
+python-control and diffrax entries are those libraries' own loops. Every row checks that its
+implementations agree on the final state (or gradient) and writes the raw numbers, the checks and
+the machine to ``DIR/bench.json``; a failed check makes ``jaxflex bench`` exit with 1. The baselines
+(scipy, numba, python-control, diffrax) come from the optional ``bench`` extra and are imported only
+inside the functions that use them (diffrax's entries are skipped, with a note, when it is missing);
+``--no-baselines`` runs the jaxflex rows alone.
 
 Agreement on a final state x against the jaxflex reference x_ref is measured per state
 component relative to that component's scale, the peak |x_ref,i(t)| over the run:
@@ -44,7 +51,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import functools
 import math
 import os
 import pathlib
@@ -61,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxflex as jf
+from benchmarks import diffrax_loop, numba_rk4
 from tuning.argtypes import positive_int
 
 AGREEMENT_RTOL = 1e-6
@@ -69,21 +76,46 @@ AGREEMENT_RTOL = 1e-6
 GRADIENT_RTOL = 1e-4
 """Largest relative disagreement accepted between the AD gradient and central differences."""
 
+DIFFRAX_GRADIENT_RTOL = 1e-6
+"""Largest relative disagreement accepted between diffrax's RK4 and jaxflex on the final-state quantity
+and its gradient (the same discretisation: they differ by round-off, ~1e-9 of the largest component)."""
+
+GRADIENT_PAIR_T_FINAL = 0.5
+"""Horizon [s] of row 3's like-for-like gradient pair (at row 1's dt: 5000 steps). Short enough that the
+final state still depends on the gains: at 2 s the loop has settled and the gradient of a final-state
+quantity is close to the round-off of the state (jaxflex and diffrax then differ by ~1e-6 of it)."""
+
 SOLVE_IVP_RTOL = 1e-10
 """solve_ivp's relative tolerance (RK45): tight enough that its answer is the exact flow's."""
 
 SOLVE_IVP_ATOL = 1e-14
 """solve_ivp's absolute tolerance: below the smallest state scale (modal rates of ~1e-13 at 2 s)."""
 
+DIFFRAX_TSIT5_RTOL = 1e-9
+"""rtol of row 1's and row 2's diffrax Tsit5 entries (atol_i = rtol * the state's peak): the work-precision
+study's tolerance at which Tsit5's error in y (4e-11) is below jaxflex's RK4 at dt = 1e-4 (2e-10)."""
+
+DIFFRAX_MAX_BATCH = 512
+"""Row 2's diffrax entries run on its largest batch up to this size (the issue's B = 512; one batch
+size only, for the run's time: the full run's 4096 and the quick run's 64 have none)."""
+
+API_SAVE_EVERY = 100
+"""``save_every`` of row 1's public-API entry (the issue's measurement)."""
+
 FD_STEP = 1e-5
 """Central-difference step in the tuner's log-gain coordinates (relative step of every gain)."""
 
 TARGETS = {
-    "single_vs_numba": 2.0,  # jaxflex time per step at most 2x the numba loop's
-    "single_vs_solve_ivp": 30.0,  # jaxflex at least 30x faster than solve_ivp
-    "batch_vs_numba_prange": 1.0,  # vmap time below the parallel numba loop's
-    "grad_vs_forward": 3.0,  # value_and_grad at most 3x one forward simulation
+    "single_vs_numba": 1.2,  # jaxflex time per step at most 1.2x the allocation-free numba loop's
+    "batch_vs_numba_prange": 0.5,  # vmap of B >= 512 at most half the numba prange loop's time (all cores)
+    "grad_vs_forward": 2.0,  # value_and_grad at most 2x one forward simulation
+    "jaxflex_vs_diffrax": 1.0,  # jaxflex faster than diffrax in every like-for-like entry
+    "solve_ivp_equal_accuracy": 30.0,  # solve_ivp at least 30x slower than jaxflex at equal accuracy (a goal)
 }
+"""The issue's targets, judged by ``evaluate_targets`` (a missed one is printed as such)."""
+
+TARGET_BATCH = 512
+"""Smallest batch of row 2 whose vmap entries are judged against numba prange."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,11 +126,15 @@ class Sizes:
         t_final, dt: horizon and RK4 step of row 1 [s] (and row 2's step).
         batch_sizes: batch sizes of row 2; batch_t_final its horizon [s] (shorter than row 1's
             so that the 4096 batch fits the run's time: row 2 is reported per trajectory-step).
-        grad_t_final: horizon of row 3's tuning problem [s] (its dt is the problem's default).
+        grad_t_final: horizon of row 3's paper job [s] (its dt is the problem's default);
+            grad_slew_t_final that of its default tuning job (``None``: the job's 1.5 s);
+            grad_pair_t_final the horizon of its like-for-like jaxflex / diffrax pair (at dt).
         mc_samples: Monte Carlo samples of row 4; mc_t_final its horizon [s] (``None``: the
             default problem's); mc_repeats its timed runs after the first (compiling) one.
         tune_iterations: iterations of row 5 (``None``: the tuner's default); tune_t_final
             its horizon (``None``: the default problem's).
+        precision_sweep: ``"full"`` or ``"quick"``: the work-precision sweeps of row 6
+            (``work_precision.Settings``); precision_t_final its horizon (``None``: t_final).
         repeats: timed runs per measurement (after a warm-up run); the median is reported.
         slow_repeats: timed runs of the slow entries (solve_ivp, python-control, the numpy
             loop, the batches, central differences).
@@ -110,11 +146,15 @@ class Sizes:
     batch_sizes: tuple[int, ...] = (512, 4096)
     batch_t_final: float = 0.25
     grad_t_final: float | None = None
+    grad_slew_t_final: float | None = None
+    grad_pair_t_final: float = GRADIENT_PAIR_T_FINAL
     mc_samples: int = 4096
     mc_t_final: float | None = None
     mc_repeats: int = 1
     tune_iterations: int | None = None
     tune_t_final: float | None = None
+    precision_sweep: str = "full"
+    precision_t_final: float | None = None
     repeats: int = 7
     slow_repeats: int = 3
     label: str = "full"
@@ -137,6 +177,7 @@ class Sizes:
             mc_repeats=1,
             tune_iterations=10,
             tune_t_final=10.0,
+            precision_sweep="quick",
             repeats=3,
             slow_repeats=1,
             label="quick",
@@ -149,6 +190,8 @@ class Sizes:
             raise ValueError(f"bench: batch sizes must be positive integers, got {self.batch_sizes!r}")
         if self.mc_samples < 1:
             raise ValueError(f"bench: mc_samples must be >= 1, got {self.mc_samples!r}")
+        if self.precision_sweep not in ("full", "quick"):
+            raise ValueError(f"bench: precision_sweep must be 'full' or 'quick', got {self.precision_sweep!r}")
         if min(self.repeats, self.slow_repeats, self.mc_repeats) < 1:
             raise ValueError(
                 f"bench: repeats must be >= 1, got {self.repeats!r}, {self.slow_repeats!r}, {self.mc_repeats!r}"
@@ -311,86 +354,33 @@ def numpy_rhs(loop: Loop, lam: np.ndarray | None = None, k: np.ndarray | None = 
     return rhs
 
 
-@functools.cache
-def numba_kernels() -> tuple[Callable, Callable]:
-    """(rk4_final, rk4_batch): the closed loop as allocation-free numba loops (compiled lazily).
+def numba_kernels(loop: Loop) -> numba_rk4.Kernels:
+    """The numba RK4 kernels for the loop's sizes (``benchmarks.numba_rk4``; compiled lazily, cached).
 
-    ``rk4_final`` integrates one trajectory and returns its final state; every work array
-    is allocated once before the time loop. ``rk4_batch`` runs it for each row of
-    per-sample gains with ``prange`` over the cores. The arithmetic is jaxflex's: the
-    controller at each of the four RK4 stages, the same mat-vecs in the same order.
+    One trajectory is straight-line code generated for (n_x, n_u, n_y) with every operand in a
+    local scalar: no allocation and no array in the time loop, no ``fastmath``, the controller at
+    each of the four RK4 stages and jaxflex's mat-vecs. ``rk4_final``, ``rk4_store`` and the
+    ``prange`` batch ``rk4_batch`` run that one trajectory loop.
     """
-    import numba
-
-    @numba.njit(cache=False, fastmath=False, inline="always")
-    def _rhs(x, out, u, v, A, B, C, CA, F, G, lam, k, eps, y_ref, u_limit):
-        nx, nu, ny = A.shape[0], B.shape[1], C.shape[0]
-        for i in range(ny):
-            e = -y_ref[i]
-            e_dot = 0.0
-            for j in range(nx):
-                e += C[i, j] * x[j]
-                e_dot += CA[i, j] * x[j]
-            v[i] = -lam[i] * e_dot - k[i] * math.tanh((lam[i] * e + e_dot) / eps[i])
-        for i in range(nu):
-            acc = 0.0
-            for j in range(nx):
-                acc += F[i, j] * x[j]
-            for j in range(ny):
-                acc += G[i, j] * v[j]
-            u[i] = min(max(acc, -u_limit[i]), u_limit[i])
-        for i in range(nx):
-            acc = 0.0
-            for j in range(nx):
-                acc += A[i, j] * x[j]
-            for j in range(nu):
-                acc += B[i, j] * u[j]
-            out[i] = acc
-
-    @numba.njit(cache=False, fastmath=False)
-    def rk4_final(A, B, C, CA, F, G, lam, k, eps, y_ref, u_limit, x0, dt, n_steps):
-        nx, nu, ny = A.shape[0], B.shape[1], C.shape[0]
-        x = x0.copy()
-        xs = np.empty(nx)
-        k1 = np.empty(nx)
-        k2 = np.empty(nx)
-        k3 = np.empty(nx)
-        k4 = np.empty(nx)
-        u = np.empty(nu)
-        v = np.empty(ny)
-        half = 0.5 * dt
-        sixth = dt / 6.0
-        for _ in range(n_steps):
-            _rhs(x, k1, u, v, A, B, C, CA, F, G, lam, k, eps, y_ref, u_limit)
-            for i in range(nx):
-                xs[i] = x[i] + half * k1[i]
-            _rhs(xs, k2, u, v, A, B, C, CA, F, G, lam, k, eps, y_ref, u_limit)
-            for i in range(nx):
-                xs[i] = x[i] + half * k2[i]
-            _rhs(xs, k3, u, v, A, B, C, CA, F, G, lam, k, eps, y_ref, u_limit)
-            for i in range(nx):
-                xs[i] = x[i] + dt * k3[i]
-            _rhs(xs, k4, u, v, A, B, C, CA, F, G, lam, k, eps, y_ref, u_limit)
-            for i in range(nx):
-                x[i] = x[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        return x
-
-    @numba.njit(cache=False, fastmath=False, parallel=True)
-    def rk4_batch(A, B, C, CA, F, G, lam, k, eps, y_ref, u_limit, x0, dt, n_steps):
-        n = lam.shape[0]
-        out = np.empty((n, x0.shape[0]))
-        for b in numba.prange(n):
-            out[b] = rk4_final(A, B, C, CA, F, G, lam[b], k[b], eps[b], y_ref, u_limit, x0, dt, n_steps)
-        return out
-
-    return rk4_final, rk4_batch
+    return numba_rk4.kernels(loop.A.shape[0], loop.B.shape[1], loop.C.shape[0])
 
 
 def _numba_args(loop: Loop, lam=None, k=None, eps=None) -> tuple:
-    lam = loop.lam if lam is None else np.ascontiguousarray(lam)
-    k = loop.k if k is None else np.ascontiguousarray(k)
-    eps = loop.eps if eps is None else np.ascontiguousarray(eps)
-    return (loop.A, loop.B, loop.C, loop.CA, loop.F, loop.G, lam, k, eps, loop.y_ref, loop.u_limit, loop.x0)
+    """The kernels' arrays (``numba_rk4.ARGUMENTS``); lam, k, eps of shape (n, n_y) for ``rk4_batch``."""
+    return numba_rk4.arrays(
+        loop.A,
+        loop.B,
+        loop.C,
+        loop.CA,
+        loop.F,
+        loop.G,
+        loop.lam if lam is None else lam,
+        loop.k if k is None else k,
+        loop.eps if eps is None else eps,
+        loop.y_ref,
+        loop.u_limit,
+        loop.x0,
+    )
 
 
 def numpy_rk4(loop: Loop) -> np.ndarray:
@@ -532,6 +522,52 @@ def _entry(name: str, timing: dict[str, Any], kind: str = "jaxflex", **extra: An
     return {"name": name, "kind": kind, **timing, **extra}
 
 
+def diffrax_rk4_final(loop: Loop) -> Callable:
+    """jit: controller -> final state by diffrax's classical RK4 at the loop's dt (``benchmarks.diffrax_loop``)."""
+    return jax.jit(diffrax_loop.final_state(diffrax_loop.rk4(loop)))
+
+
+def diffrax_tsit5_final(loop: Loop, scale: np.ndarray, rtol: float = DIFFRAX_TSIT5_RTOL) -> Callable:
+    """jit: controller -> (final state, steps) by diffrax Tsit5, rtol and atol_i = rtol * scale_i."""
+    solve = diffrax_loop.tsit5(loop)
+    atol = jnp.asarray(rtol * np.asarray(scale))
+
+    def run(controller):
+        sol = solve(controller, rtol, atol)
+        return sol.ys[-1], sol.stats["num_steps"]
+
+    return jax.jit(run)
+
+
+def diffrax_single_entries(loop: Loop, sizes: Sizes, x_ref: np.ndarray, scale: np.ndarray) -> list[dict[str, Any]]:
+    """Row 1's diffrax entries: fixed-step RK4 at the loop's dt, and adaptive Tsit5."""
+    ctrl = loop.controller
+    rk4 = diffrax_rk4_final(loop)
+    c, x = compile_time(lambda: rk4(ctrl))
+    entries = [
+        _entry(
+            "diffrax RK4 (ConstantStepSize, same dt), final state",
+            time_call(lambda: rk4(ctrl), sizes.repeats),
+            "baseline",
+            compile_s=c,
+            disagreement=state_disagreement(x, x_ref, scale),
+        )
+    ]
+    tsit = diffrax_tsit5_final(loop, scale)
+    c, (x, steps) = compile_time(lambda: tsit(ctrl))
+    entries.append(
+        _entry(
+            f"diffrax Tsit5 (PIDController rtol {DIFFRAX_TSIT5_RTOL:g}, atol scaled), final state",
+            time_call(lambda: tsit(ctrl), sizes.repeats),
+            "baseline",
+            compile_s=c,
+            disagreement=state_disagreement(x, x_ref, scale),
+            adaptive_steps=int(steps),
+        )
+    )
+    return entries
+
+
 def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
     """Row 1: one simulation; every implementation against the jaxflex reference final state."""
     ctrl, ref = loop.controller, loop.reference
@@ -573,14 +609,38 @@ def row_single(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
             disagreement=state_disagreement(api_call(), x_ref, scale),
         )
     )
+    every = API_SAVE_EVERY if n % API_SAVE_EVERY == 0 else n
+
+    def api_call_saved():
+        return jf.simulate(loop.model, ctrl, ref, t_final=loop.t_final, dt=loop.dt, save_every=every).x[-1]
+
+    t = time_call(api_call_saved, sizes.repeats)
+    out["entries"].append(
+        _entry(
+            f"jaxflex simulate() call, save_every={every} (eager checks included)",
+            t,
+            disagreement=state_disagreement(api_call_saved(), x_ref, scale),
+        )
+    )
     if baselines:
-        rk4, _ = numba_kernels()
+        rk4 = numba_kernels(loop).rk4_final
         args = _numba_args(loop)
         c_nb, x = compile_time(lambda: rk4(*args, loop.dt, n))
         t = time_call(lambda: rk4(*args, loop.dt, n), sizes.repeats)
         out["entries"].append(
-            _entry("numba RK4 loop", t, "baseline", compile_s=c_nb, disagreement=state_disagreement(x, x_ref, scale))
+            _entry(
+                "numba RK4 loop (allocation-free, scalar, no fastmath)",
+                t,
+                "baseline",
+                compile_s=c_nb,
+                disagreement=state_disagreement(x, x_ref, scale),
+            )
         )
+        why = diffrax_loop.missing()
+        if why is None:
+            out["entries"] += diffrax_single_entries(loop, sizes, x_ref, scale)
+        else:
+            out["diffrax_note"] = f"diffrax entries skipped: {why}"
         ivp = {}
 
         def run_ivp():
@@ -643,7 +703,11 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
     out: dict[str, Any] = {"n_steps": loop.n_steps, "t_final": loop.t_final, "batches": [], "note": BATCH_NOTE}
     vmapped = jaxflex_batch(loop)
     ref = loop.reference
-    rk4_batch = numba_kernels()[1] if baselines else None
+    rk4_batch = numba_kernels(loop).rk4_batch if baselines else None
+    diffrax_batch = _diffrax_batch_fns(loop) if baselines else None
+    diffrax_size = max([int(b) for b in sizes.batch_sizes if int(b) <= DIFFRAX_MAX_BATCH], default=None)
+    if baselines and diffrax_batch is None:
+        out["diffrax_note"] = f"diffrax entries skipped: {diffrax_loop.missing()}"
     for n_batch in sizes.batch_sizes:
         lam, k, eps = batch_gains(loop, int(n_batch))
         check_batch_stable(loop, lam, k, eps)
@@ -688,10 +752,41 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
                     disagreement=state_disagreement(x, x_ref, scale),
                 )
             )
+            if n_batch == diffrax_size and diffrax_batch is not None:
+                res["entries"] += diffrax_batch_entries(diffrax_batch, ctrls, sizes, x_ref, scale)
         for e in res["entries"]:
             e["ns_per_trajectory_step"] = e["median_s"] / steps * 1e9
         out["batches"].append(res)
     return out
+
+
+def diffrax_batch_entries(fns: dict[str, Callable], ctrls: Any, sizes: Sizes, x_ref, scale) -> list[dict[str, Any]]:
+    """Row 2's diffrax entries: ``vmap`` over the same batch of controllers, one device."""
+    entries = []
+    for name, fn in fns.items():
+        c, x = compile_time(lambda fn=fn: fn(ctrls))
+        t = time_call(lambda fn=fn: fn(ctrls), sizes.slow_repeats, warmup=0)
+        entries.append(_entry(name, t, "baseline", compile_s=c, disagreement=state_disagreement(x, x_ref, scale)))
+    return entries
+
+
+def _diffrax_batch_fns(loop: Loop) -> dict[str, Callable] | None:
+    """jit(vmap) of the diffrax RK4 and Tsit5 final states over a batch of controllers (gains batched)."""
+    if diffrax_loop.missing() is not None:
+        return None
+    axes = batch_axes(loop)
+    rk4 = jax.jit(jax.vmap(diffrax_loop.final_state(diffrax_loop.rk4(loop)), in_axes=(axes,)))
+    xs = jax.jit(lambda c: jf.simulate(loop.model, c, loop.reference, t_final=loop.t_final, dt=loop.dt).x)(
+        loop.controller
+    )
+    scale = np.max(np.abs(np.asarray(xs)), axis=0)
+    atol = jnp.asarray(DIFFRAX_TSIT5_RTOL * np.where(scale > 0, scale, 1.0))
+    tsit = diffrax_loop.final_state(diffrax_loop.tsit5(loop))
+    tsit_batch = jax.jit(jax.vmap(lambda c: tsit(c, DIFFRAX_TSIT5_RTOL, atol), in_axes=(axes,)))
+    return {
+        "diffrax RK4 (ConstantStepSize) vmap, one device": rk4,
+        f"diffrax Tsit5 (PIDController rtol {DIFFRAX_TSIT5_RTOL:g}) vmap, one device": tsit_batch,
+    }
 
 
 def _problem(t_final: float | None) -> Any:
@@ -700,19 +795,18 @@ def _problem(t_final: float | None) -> Any:
     return tuning.default_problem() if t_final is None else tuning.default_problem(t_final=t_final)
 
 
-def row_gradient(sizes: Sizes) -> dict[str, Any]:
-    """Row 3: value_and_grad of the default tuning cost against a forward simulation and FD.
-
-    The parameters are the tuner's: θ of ``tuning.gain_space(problem)`` (log-gains), mapped to
-    (controller, reference) by ``space.unflatten``; the cost is ``tuning.cost.evaluate``'s.
-    """
+def _gradient_job(problem: Any, space: Any, sizes: Sizes) -> dict[str, Any]:
+    """Row 3 for one tuning job: a forward simulation, the forward cost, ``value_and_grad`` of the cost
+    the tuner's way (``tuning.gradient.value_and_grad(problem, space)``, ``"auto"``) and the other
+    mode, and central differences of all parameters."""
     import tuning
     from tuning.cost import evaluate, simulate_response
+    from tuning.gradient import resolve_gradient
 
-    problem = _problem(sizes.grad_t_final)
-    space = tuning.gain_space(problem)
     theta0 = jnp.asarray(space.initial())
     n_params = int(theta0.shape[0])
+    tuner_mode = resolve_gradient("auto", n_params, robust=False, custom_cost=False)
+    other_mode = "reverse" if tuner_mode == "forward" else "forward"
 
     def cost(theta):
         controller, reference = space.unflatten(theta)
@@ -724,7 +818,7 @@ def row_gradient(sizes: Sizes) -> dict[str, Any]:
 
     forward_sim = jax.jit(response)
     forward_cost = jax.jit(cost)
-    value_and_grad = jax.jit(jax.value_and_grad(cost))
+    grads = {m: jax.jit(tuning.gradient.value_and_grad(problem, space, m)) for m in (tuner_mode, other_mode)}
     basis = np.eye(n_params) * FD_STEP
     probes = [theta0 + sign * basis[i] for i in range(n_params) for sign in (1.0, -1.0)]
 
@@ -738,6 +832,7 @@ def row_gradient(sizes: Sizes) -> dict[str, Any]:
         "n_steps": problem.n_steps,
         "n_params": n_params,
         "params": list(space.names()),
+        "tuner_gradient": tuner_mode,
         "fd_step": FD_STEP,
         "entries": [],
     }
@@ -753,22 +848,134 @@ def row_gradient(sizes: Sizes) -> dict[str, Any]:
             "forward cost (simulate + tuning.cost)", time_call(lambda: forward_cost(theta0), sizes.repeats), compile_s=c
         )
     )
-    c, (vg_value, grad) = compile_time(lambda: value_and_grad(theta0))
-    out["entries"].append(
-        _entry("value_and_grad of the cost", time_call(lambda: value_and_grad(theta0), sizes.repeats), compile_s=c)
-    )
-    fd_grad = central_differences()
+    results = {}
+    for mode in (tuner_mode, other_mode):
+        f = grads[mode]
+        c, ((vg_value, _), grad) = compile_time(lambda f=f: f(theta0))
+        results[mode] = (vg_value, np.asarray(grad))
+        label = "the tuner's" if mode == tuner_mode else "the other mode"
+        name = f"value_and_grad of the cost, {mode} mode ({label})"
+        out["entries"].append(_entry(name, time_call(lambda f=f: f(theta0), sizes.repeats), compile_s=c))
+    fd_grad = np.asarray(central_differences())
     out["entries"].append(
         _entry(
             f"central differences, {2 * n_params} cost evaluations", time_call(central_differences, sizes.slow_repeats)
         )
     )
-    grad, fd_grad = np.asarray(grad), np.asarray(fd_grad)
+    vg_value, grad = results[tuner_mode]
+    other = results[other_mode][1]
+    scale = max(float(np.max(np.abs(grad))), 1e-300)
     out["cost"] = float(value)
     out["gradient"] = grad.tolist()
+    out["other_mode_gradient"] = other.tolist()
     out["fd_gradient"] = fd_grad.tolist()
     out["value_disagreement"] = abs(float(vg_value) - float(value)) / max(abs(float(value)), 1e-300)
-    out["gradient_disagreement"] = float(np.max(np.abs(grad - fd_grad)) / max(np.max(np.abs(grad)), 1e-300))
+    out["gradient_disagreement"] = float(np.max(np.abs(grad - fd_grad)) / scale)
+    out["mode_disagreement"] = float(np.max(np.abs(grad - other)) / scale)
+    return out
+
+
+def row_gradient(sizes: Sizes, like_for_like: Loop | None = None, baselines: bool = False) -> dict[str, Any]:
+    """Row 3: value_and_grad of the tuning cost against a forward simulation and FD, for the
+    default tuning job (``jaxflex tune``'s: ``tuning.slew_problem()``, its 4 parameters of
+    ``structure_space``) and, under ``paper_job``, the paper's job (``tuning.default_problem``,
+    6 log-gains of ``tuning.gain_space``; horizon ``sizes.grad_t_final``).
+
+    The parameters are the tuner's θ, mapped to (controller, reference) by ``space.unflatten``;
+    the cost is ``tuning.cost.evaluate``'s, differentiated the tuner's way and the other way.
+    ``like_for_like``: a loop (row 1's) for the like-for-like jaxflex / diffrax pair of
+    ``final_state_gradients`` (diffrax with ``baselines`` only; ``GRADIENT_PAIR_T_FINAL``).
+    """
+    import tuning
+    from tuning.structures import slew_problem, structure_space
+
+    slew = slew_problem() if sizes.grad_slew_t_final is None else slew_problem(t_final=sizes.grad_slew_t_final)
+    out = _gradient_job(slew, structure_space(slew, tune_eps=True), sizes)
+    out["job"] = "default tuning job (collocated SMC on a quintic slew, jaxflex tune)"
+    paper = _problem(sizes.grad_t_final)
+    out["paper_job"] = _gradient_job(paper, tuning.gain_space(paper), sizes)
+    out["paper_job"]["job"] = "the paper's job (decoupled SMC on a step: tune --controller decoupled --reference step)"
+    if like_for_like is not None:
+        out["like_for_like"] = final_state_gradients(like_for_like, sizes, baselines)
+    return out
+
+
+def final_state_quantity(loop: Loop, scale: np.ndarray, final_state: Callable) -> Callable:
+    """gains -> sum_i x_i(T) / scale_i: a final-state quantity of the loop's controller with ``gains``.
+
+    ``final_state``: controller -> x(T) (jaxflex's or diffrax's). Its gradient is the sum of the
+    final state's sensitivities to the SMC gains (lam, k, eps), each state over its peak.
+    """
+    w = jnp.asarray(1.0 / np.asarray(scale))
+
+    def quantity(gains):
+        return final_state(loop.controller.replace(gains=gains)) @ w
+
+    return quantity
+
+
+def final_state_gradients(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
+    """Row 3's like-for-like pair: forward and ``value_and_grad`` w.r.t. the SMC gains of the same
+    final-state quantity (``final_state_quantity``) by jaxflex and by diffrax's RK4 (default adjoint,
+    ``RecursiveCheckpointAdjoint``), both under ``jit`` on ``loop`` (row 1's scenario over
+    ``GRADIENT_PAIR_T_FINAL``)."""
+    xs = jax.jit(lambda c: jf.simulate(loop.model, c, loop.reference, t_final=loop.t_final, dt=loop.dt).x)(
+        loop.controller
+    )
+    scale = np.max(np.abs(np.asarray(xs)), axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    gains = loop.controller.gains
+    jx_final = jaxflex_final_state(loop)
+    impls = {"jaxflex": final_state_quantity(loop, scale, lambda c: jx_final(c, loop.reference))}
+    out: dict[str, Any] = {
+        "quantity": "sum_i x_i(T) / max_t |x_i(t)|, w.r.t. the SMC gains (lam, k, eps)",
+        "t_final": loop.t_final,
+        "dt": loop.dt,
+        "n_steps": loop.n_steps,
+        "entries": [],
+    }
+    if baselines:
+        why = diffrax_loop.missing()
+        if why is None:
+            impls["diffrax RK4"] = final_state_quantity(loop, scale, diffrax_loop.final_state(diffrax_loop.rk4(loop)))
+        else:
+            out["diffrax_note"] = f"diffrax entries skipped: {why}"
+    results = {}
+    for name, quantity in impls.items():
+        kind = "jaxflex" if name == "jaxflex" else "baseline"
+        forward = jax.jit(quantity)
+        vg = jax.jit(jax.value_and_grad(quantity))
+        c, value = compile_time(lambda f=forward: f(gains))
+        out["entries"].append(
+            _entry(
+                f"final-state quantity, {name}: forward",
+                time_call(lambda f=forward: f(gains), sizes.repeats),
+                kind,
+                compile_s=c,
+            )
+        )
+        c, (v, g) = compile_time(lambda f=vg: f(gains))
+        adjoint = "" if name == "jaxflex" else " (RecursiveCheckpointAdjoint)"
+        out["entries"].append(
+            _entry(
+                f"final-state quantity, {name}: value_and_grad{adjoint}",
+                time_call(lambda f=vg: f(gains), sizes.repeats),
+                kind,
+                compile_s=c,
+            )
+        )
+        flat = np.concatenate([np.ravel(np.asarray(a)) for a in jax.tree_util.tree_leaves(g)])
+        results[name] = (float(value), float(v), flat)
+    value, v, grad = results["jaxflex"]
+    out["value"] = value
+    out["gradient"] = grad.tolist()
+    out["value_disagreement"] = abs(v - value) / max(abs(value), 1e-300)
+    if "diffrax RK4" in results:
+        d_value, _, d_grad = results["diffrax RK4"]
+        out["diffrax_value_disagreement"] = abs(d_value - value) / max(abs(value), 1e-300)
+        out["diffrax_gradient_disagreement"] = float(
+            np.max(np.abs(d_grad - grad)) / max(float(np.max(np.abs(grad))), 1e-300)
+        )
     return out
 
 
@@ -890,52 +1097,117 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------
 # The run, the table and the command line
 
-ROWS = ("single", "batch", "gradient", "monte_carlo", "tune")
+ROWS = ("single", "batch", "gradient", "monte_carlo", "tune", "precision")
 
 
 def _by_name(entries: list[dict], prefix: str) -> dict | None:
     return next((e for e in entries if e["name"].startswith(prefix)), None)
 
 
+def _target(text: str, measured: float | None, met: bool) -> dict[str, Any]:
+    return {"target": text, "measured": measured, "met": bool(met)}
+
+
 def evaluate_targets(rows: dict[str, Any]) -> list[dict[str, Any]]:
-    """The issue's targets against the measured ratios (one record per target and batch size)."""
+    """The issue's targets (``TARGETS``) against the measured ratios: one record per target and entry.
+
+    Row 1: jaxflex jit / the numba loop, and jaxflex / diffrax RK4 at the same dt. Row 2 (batches of
+    at least ``TARGET_BATCH``): each jaxflex vmap entry / numba prange; every batch with diffrax entries:
+    jaxflex vmap (one device) / diffrax RK4 vmap. Row 3: value_and_grad / forward of the tuning cost
+    and of the final-state quantity, and jaxflex / diffrax value_and_grad. Precision: solve_ivp (RK45,
+    DOP853) / jaxflex and diffrax Tsit5 / jaxflex at each stated accuracy (interpolated times).
+    """
     out = []
     single = rows.get("single")
     if single:
         jx = _by_name(single["entries"], "jaxflex jit, final state")
         nb = _by_name(single["entries"], "numba RK4 loop")
-        ivp = _by_name(single["entries"], "scipy solve_ivp")
+        dfx = _by_name(single["entries"], "diffrax RK4")
         if jx and nb:
             r = jx["median_s"] / nb["median_s"]
             lim = TARGETS["single_vs_numba"]
-            out.append({"target": f"row 1: jaxflex / numba time <= {lim:g}", "measured": r, "met": r <= lim})
-        if jx and ivp:
-            r = ivp["median_s"] / jx["median_s"]
-            lim = TARGETS["single_vs_solve_ivp"]
-            out.append({"target": f"row 1: solve_ivp / jaxflex time >= {lim:g}", "measured": r, "met": r >= lim})
+            out.append(_target(f"row 1: jaxflex jit / numba loop time <= {lim:g}", r, r <= lim))
+        if jx and dfx:
+            r = jx["median_s"] / dfx["median_s"]
+            lim = TARGETS["jaxflex_vs_diffrax"]
+            out.append(_target(f"row 1: jaxflex jit / diffrax RK4 (same dt) time < {lim:g}", r, r < lim))
     for batch in (rows.get("batch") or {}).get("batches", []):
         nb = _by_name(batch["entries"], "numba RK4 loop, prange")
-        if not nb:
-            continue
         lim = TARGETS["batch_vs_numba_prange"]
-        for prefix in ("jaxflex vmap, one device", "jaxflex vmap, sharded"):
-            jx = _by_name(batch["entries"], prefix)
-            if jx:
-                r = jx["median_s"] / nb["median_s"]
-                out.append(
-                    {
-                        "target": f"row 2 (batch {batch['batch']}): {jx['name']} / numba prange < {lim:g}",
-                        "measured": r,
-                        "met": r < lim,
-                    }
+        if nb and batch["batch"] >= TARGET_BATCH:
+            for prefix in ("jaxflex vmap, one device", "jaxflex vmap, sharded"):
+                jx = _by_name(batch["entries"], prefix)
+                if jx:
+                    r = jx["median_s"] / nb["median_s"]
+                    out.append(
+                        _target(f"row 2 (batch {batch['batch']}): {jx['name']} / numba prange <= {lim:g}", r, r <= lim)
+                    )
+        dfx = _by_name(batch["entries"], "diffrax RK4")
+        jx = _by_name(batch["entries"], "jaxflex vmap, one device")
+        if dfx and jx:
+            r = jx["median_s"] / dfx["median_s"]
+            lim = TARGETS["jaxflex_vs_diffrax"]
+            out.append(
+                _target(
+                    f"row 2 (batch {batch['batch']}): jaxflex vmap / diffrax RK4 vmap (one device) < {lim:g}",
+                    r,
+                    r < lim,
                 )
+            )
     grad = rows.get("gradient")
     if grad:
-        vg = _by_name(grad["entries"], "value_and_grad")
-        fwd = _by_name(grad["entries"], "forward simulation")
         lim = TARGETS["grad_vs_forward"]
-        r = vg["median_s"] / fwd["median_s"]
-        out.append({"target": f"row 3: value_and_grad / forward simulation <= {lim:g}", "measured": r, "met": r <= lim})
+        for job, label in ((grad, "default job"), (grad.get("paper_job"), "paper's job")):
+            if not job:
+                continue
+            vg = _by_name(job["entries"], "value_and_grad")
+            fwd = _by_name(job["entries"], "forward simulation")
+            r = vg["median_s"] / fwd["median_s"]
+            out.append(
+                _target(
+                    f"row 3 ({label}): value_and_grad ({job.get('tuner_gradient', 'reverse')} mode, the tuner's) / "
+                    f"forward simulation <= {lim:g}",
+                    r,
+                    r <= lim,
+                )
+            )
+        pair = grad.get("like_for_like")
+        if pair:
+            jx_g = _by_name(pair["entries"], "final-state quantity, jaxflex: value_and_grad")
+            dfx_g = _by_name(pair["entries"], "final-state quantity, diffrax RK4: value_and_grad")
+            if dfx_g:
+                r = jx_g["median_s"] / dfx_g["median_s"]
+                lim = TARGETS["jaxflex_vs_diffrax"]
+                out.append(
+                    _target(f"row 3 (final-state quantity): jaxflex / diffrax RK4 value_and_grad < {lim:g}", r, r < lim)
+                )
+    prec = rows.get("precision")
+    if prec:
+        from benchmarks import work_precision as wp
+
+        for rec in prec["equal_accuracy"]:
+            acc = rec["accuracy"]
+            for name in (wp.RK45, wp.DOP853):
+                if name in rec["ratio_to_jaxflex"]:
+                    r = rec["ratio_to_jaxflex"][name]
+                    lim = TARGETS["solve_ivp_equal_accuracy"]
+                    out.append(
+                        _target(
+                            f"precision (max error {acc:g}): {name} / jaxflex time >= {lim:g} (goal)",
+                            r,
+                            r is not None and r >= lim,
+                        )
+                    )
+            if wp.DIFFRAX_TSIT5 in rec["ratio_to_jaxflex"]:
+                r = rec["ratio_to_jaxflex"][wp.DIFFRAX_TSIT5]
+                lim = TARGETS["jaxflex_vs_diffrax"]
+                out.append(
+                    _target(
+                        f"precision (max error {acc:g}): {wp.DIFFRAX_TSIT5} / jaxflex time > {lim:g}",
+                        r,
+                        r is not None and r > lim,
+                    )
+                )
     return out
 
 
@@ -953,8 +1225,27 @@ def agreement_checks(rows: dict[str, Any]) -> list[dict[str, Any]]:
             add(f"row 2 (batch {batch['batch']}) final states: {e['name']}", e["disagreement"], AGREEMENT_RTOL)
     grad = rows.get("gradient")
     if grad:
-        add("row 3 cost value: value_and_grad vs forward", grad["value_disagreement"], 1e-12)
-        add("row 3 gradient: AD vs central differences", grad["gradient_disagreement"], GRADIENT_RTOL)
+        for job, label in ((grad, "default job"), (grad.get("paper_job"), "paper's job")):
+            if not job:
+                continue
+            add(f"row 3 ({label}) cost value: value_and_grad vs forward", job["value_disagreement"], 1e-12)
+            add(f"row 3 ({label}) gradient: AD vs central differences", job["gradient_disagreement"], GRADIENT_RTOL)
+            if "mode_disagreement" in job:
+                add(f"row 3 ({label}) gradient: forward vs reverse mode", job["mode_disagreement"], 1e-10)
+        pair = grad.get("like_for_like")
+        if pair:
+            add("row 3 final-state quantity: value_and_grad vs forward", pair["value_disagreement"], 1e-12)
+            if "diffrax_gradient_disagreement" in pair:
+                add(
+                    "row 3 final-state quantity: diffrax RK4 vs jaxflex value",
+                    pair["diffrax_value_disagreement"],
+                    DIFFRAX_GRADIENT_RTOL,
+                )
+                add(
+                    "row 3 final-state quantity: diffrax RK4 vs jaxflex gradient",
+                    pair["diffrax_gradient_disagreement"],
+                    DIFFRAX_GRADIENT_RTOL,
+                )
     mc = rows.get("monte_carlo")
     if mc:
         add(
@@ -962,7 +1253,24 @@ def agreement_checks(rows: dict[str, Any]) -> list[dict[str, Any]]:
             mc["disagreement"],
             AGREEMENT_RTOL,
         )
+    prec = rows.get("precision")
+    if prec and prec["reference"].get("check"):
+        c = prec["reference"]["check"]
+        add(f"precision reference vs {c['simulator']} (max relative error in y)", c["disagreement"], c["tolerance"])
     return checks
+
+
+def row_precision(sizes: Sizes, baselines: bool, out_dir: str | os.PathLike | None, log: Callable) -> dict[str, Any]:
+    """Row 6: the work-precision study (``benchmarks.work_precision``) and its plot in ``out_dir``."""
+    from benchmarks import work_precision as wp
+
+    settings = wp.Settings.quick() if sizes.precision_sweep == "quick" else wp.Settings.full()
+    t_final = sizes.t_final if sizes.precision_t_final is None else sizes.precision_t_final
+    result = wp.run(paper_loop(t_final, sizes.dt), settings, baselines=baselines, log=log)
+    result["settings"] = dataclasses.asdict(settings)
+    if out_dir is not None:
+        result["plot"] = str(wp.plot(result, pathlib.Path(out_dir) / "work_precision.png"))
+    return result
 
 
 def run_benchmarks(
@@ -1009,9 +1317,10 @@ def run_benchmarks(
     steps = {
         "single": lambda: row_single(paper_loop(sizes.t_final, sizes.dt), sizes, baselines),
         "batch": lambda: row_batch(paper_loop(sizes.batch_t_final, sizes.dt), sizes, baselines),
-        "gradient": lambda: row_gradient(sizes),
+        "gradient": lambda: row_gradient(sizes, paper_loop(sizes.grad_pair_t_final, sizes.dt), baselines),
         "monte_carlo": lambda: row_monte_carlo(sizes),
         "tune": lambda: row_tune(sizes, out_dir if out_dir is not None else "."),
+        "precision": lambda: row_precision(sizes, baselines, out_dir, log),
     }
     for name in ROWS:
         if name in rows:
@@ -1066,22 +1375,42 @@ def format_table(results: dict[str, Any]) -> str:
         base = _by_name(r["entries"], "jaxflex jit, final state")["median_s"]
         for e in r["entries"]:
             line("1", e, f"{e['ns_per_step']:.0f} ns", f"{e['median_s'] / base:.2f}x", e["disagreement"])
+        if r.get("diffrax_note"):
+            lines.append(f"     note: {r['diffrax_note']}")
     for b in (rows.get("batch") or {}).get("batches", []):
         base = _by_name(b["entries"], "jaxflex vmap, one device")["median_s"]
         for e in b["entries"]:
             e = {**e, "name": f"[{b['batch']}] {e['name']}"}
             line("2", e, f"{e['ns_per_trajectory_step']:.1f} ns/tr", f"{e['median_s'] / base:.2f}x", e["disagreement"])
-    if rows.get("batch", {}).get("note"):
-        lines.append(f"     note: {rows['batch']['note']}")
+    for key in ("note", "diffrax_note"):
+        if (rows.get("batch") or {}).get(key):
+            lines.append(f"     note: {rows['batch'][key]}")
     if "gradient" in rows:
         r = rows["gradient"]
-        base = _by_name(r["entries"], "forward simulation")["median_s"]
-        for e in r["entries"]:
-            line("3", e, f"{e['median_s'] / r['n_steps'] * 1e9:.0f} ns", f"{e['median_s'] / base:.2f}x")
-        lines.append(
-            f"     gradient vs central differences: {r['gradient_disagreement']:.1e} relative "
-            f"({r['n_params']} log-gains, {r['n_steps']} steps)"
-        )
+        for job, prefix in ((r, ""), (r.get("paper_job"), "paper's job: ")):
+            if not job:
+                continue
+            base = _by_name(job["entries"], "forward simulation")["median_s"]
+            for e in job["entries"]:
+                e = {**e, "name": prefix + e["name"]}
+                line("3", e, f"{e['median_s'] / job['n_steps'] * 1e9:.0f} ns", f"{e['median_s'] / base:.2f}x")
+            mode = f", forward vs reverse {job['mode_disagreement']:.1e}" if "mode_disagreement" in job else ""
+            lines.append(
+                f"     {prefix or 'default job: '}gradient vs central differences: {job['gradient_disagreement']:.1e} "
+                f"relative{mode} ({job['n_params']} parameters, {job['n_steps']} steps)"
+            )
+        pair = r.get("like_for_like")
+        if pair:
+            base = _by_name(pair["entries"], "final-state quantity, jaxflex: forward")["median_s"]
+            for e in pair["entries"]:
+                line("3", e, f"{e['median_s'] / pair['n_steps'] * 1e9:.0f} ns", f"{e['median_s'] / base:.2f}x")
+            agree = (
+                f"; diffrax RK4 vs jaxflex: value {pair['diffrax_value_disagreement']:.1e}, gradient "
+                f"{pair['diffrax_gradient_disagreement']:.1e} relative"
+                if "diffrax_gradient_disagreement" in pair
+                else f"; {pair.get('diffrax_note', '')}"
+            )
+            lines.append(f"     final-state quantity: {pair['quantity']}, {pair['n_steps']} steps{agree}")
     if "monte_carlo" in rows:
         r = rows["monte_carlo"]
         base = r["entries"][0]["median_s"]
@@ -1099,11 +1428,16 @@ def format_table(results: dict[str, Any]) -> str:
             f"{r['simulations']} simulations ({_fmt_time(r['per_iteration_s'])} per iteration), "
             f"cost {r['initial_cost']:.4g} -> {r['best_cost']:.4g}"
         )
+    if "precision" in rows:
+        from benchmarks import work_precision
+
+        lines.extend(work_precision.format_lines(rows["precision"]))
     lines.append("")
     lines.append("ratio: time / the row's first jaxflex entry; per step: ns per (trajectory-)step; agree: relative")
     lines.append("disagreement of the final state with the row's jaxflex reference (per state, to its peak |x_i|).")
     for t in results["targets"]:
-        lines.append(f"target {'met   ' if t['met'] else 'MISSED'} {t['target']}: measured {t['measured']:.3g}")
+        measured = "not reached by the sweep" if t["measured"] is None else f"{t['measured']:.3g}"
+        lines.append(f"target {'met   ' if t['met'] else 'MISSED'} {t['target']}: measured {measured}")
     bad = [c for c in results["agreement"] if not c["ok"]]
     lines.append(
         "agreement: all checks pass"
@@ -1168,6 +1502,10 @@ def _flat_entries(results: dict[str, Any]) -> list[dict[str, Any]]:
     for row in ("gradient", "monte_carlo"):
         for e in (rows.get(row) or {}).get("entries", []):
             add(row, e)
+    for e in (((rows.get("gradient") or {}).get("paper_job")) or {}).get("entries", []):
+        add("gradient", {**e, "name": "paper's job: " + e["name"]})
+    for e in ((rows.get("gradient") or {}).get("like_for_like") or {}).get("entries", []):
+        add("gradient", e)
     tune = rows.get("tune")
     if tune:
         add("tune", {"name": tune["command"], "kind": "jaxflex", "median_s": tune["wall_s"]})
@@ -1336,14 +1674,22 @@ def _run_cli(args: argparse.Namespace) -> int:
 def register(subparsers: Any) -> None:
     """Add the ``bench`` subcommand to the ``jaxflex`` command line."""
     p = subparsers.add_parser(
-        "bench", help="time jaxflex against scipy, python-control and numba, and the gradient and tuning rows"
+        "bench",
+        help="time jaxflex against scipy, python-control, numba and diffrax, the gradient, tuning and "
+        "work-precision rows",
     )
     p.add_argument("--quick", action="store_true", help="smaller batches and horizons (a few minutes at most)")
     p.add_argument("--out", default="bench", help="output folder for bench.json (default ./bench)")
     p.add_argument(
-        "--no-baselines", action="store_true", help="jaxflex rows only (no scipy, numba or python-control needed)"
+        "--no-baselines",
+        action="store_true",
+        help="jaxflex rows only (no scipy, numba, python-control or diffrax needed)",
     )
-    p.add_argument("--rows", default=None, help=f"comma-separated subset of {','.join(ROWS)} (default: all)")
+    p.add_argument(
+        "--rows",
+        default=None,
+        help=f"comma-separated subset of {','.join(ROWS)} (default: all; precision = the work-precision study)",
+    )
     p.add_argument(
         "--compare",
         default=None,

@@ -17,6 +17,7 @@ import pytest
 
 import jaxflex as jf
 from benchmarks import bench, memory_bench
+from benchmarks import work_precision as wp
 from jaxflex.cli import build_parser
 
 TINY = bench.Sizes(
@@ -25,6 +26,8 @@ TINY = bench.Sizes(
     batch_sizes=(2, 4),
     batch_t_final=0.005,
     grad_t_final=0.2,
+    grad_slew_t_final=0.1,
+    grad_pair_t_final=0.01,
     mc_samples=3,
     mc_t_final=0.2,
     tune_iterations=1,
@@ -87,6 +90,7 @@ def test_jaxflex_rows_agree_without_baselines(simulation_rows):
         "jaxflex jit, final state",
         "jaxflex jit, every step stored",
         "jaxflex simulate() call (eager checks included)",
+        "jaxflex simulate() call, save_every=100 (eager checks included)",
     ]
     for e in single["entries"]:
         assert TIMING_KEYS <= set(e)
@@ -108,21 +112,38 @@ def test_jaxflex_rows_agree_without_baselines(simulation_rows):
 
 def test_gradient_row_matches_finite_differences(gradient_row):
     grad = gradient_row["rows"]["gradient"]
-    assert grad["n_params"] == len(grad["gradient"]) == len(grad["fd_gradient"]) == len(grad["params"])
-    assert grad["n_steps"] == round(TINY.grad_t_final / grad["dt"])
-    assert np.all(np.isfinite(grad["gradient"]))
-    assert np.any(np.asarray(grad["gradient"]) != 0.0)
-    assert grad["gradient_disagreement"] <= bench.GRADIENT_RTOL
-    assert grad["value_disagreement"] <= 1e-12
-    names = [e["name"] for e in grad["entries"]]
-    assert any(n.startswith("value_and_grad") for n in names)
-    assert f"central differences, {2 * grad['n_params']} cost evaluations" in names
-    # Only the gradient target is judged without baselines; its ratio is the measured one.
-    (target,) = gradient_row["targets"]
-    vg = next(e for e in grad["entries"] if e["name"].startswith("value_and_grad"))
-    fwd = next(e for e in grad["entries"] if e["name"].startswith("forward simulation"))
-    assert target["measured"] == pytest.approx(vg["median_s"] / fwd["median_s"])
-    assert target["met"] == (target["measured"] <= bench.TARGETS["grad_vs_forward"])
+    jobs = {"default": grad, "paper": grad["paper_job"]}
+    assert jobs["default"]["tuner_gradient"] == "forward" and jobs["paper"]["tuner_gradient"] == "reverse"
+    assert jobs["default"]["n_params"] == 4 and jobs["paper"]["n_params"] == 6
+    assert jobs["default"]["n_steps"] == round(TINY.grad_slew_t_final / jobs["default"]["dt"])
+    assert jobs["paper"]["n_steps"] == round(TINY.grad_t_final / jobs["paper"]["dt"])
+    for job in jobs.values():
+        assert job["n_params"] == len(job["gradient"]) == len(job["fd_gradient"]) == len(job["params"])
+        assert np.all(np.isfinite(job["gradient"]))
+        assert np.any(np.asarray(job["gradient"]) != 0.0)
+        assert job["gradient_disagreement"] <= bench.GRADIENT_RTOL
+        assert job["mode_disagreement"] <= 1e-10
+        assert job["value_disagreement"] <= 1e-12
+        names = [e["name"] for e in job["entries"]]
+        assert names[2].startswith(f"value_and_grad of the cost, {job['tuner_gradient']} mode (the tuner's)")
+        assert names[3].startswith("value_and_grad of the cost") and "(the other mode)" in names[3]
+        assert f"central differences, {2 * job['n_params']} cost evaluations" in names
+    # Without baselines only the gradient targets are judged: the two jobs (the final-state pair's
+    # diffrax comparison needs the baselines).
+    targets = gradient_row["targets"]
+    assert len(targets) == 2
+    for target, job in zip(targets, jobs.values()):
+        vg = next(e for e in job["entries"] if e["name"].startswith("value_and_grad"))
+        fwd = next(e for e in job["entries"] if e["name"].startswith("forward simulation"))
+        assert target["measured"] == pytest.approx(vg["median_s"] / fwd["median_s"])
+        assert target["met"] == (target["measured"] <= bench.TARGETS["grad_vs_forward"])
+    pair = grad["like_for_like"]
+    assert [e["name"] for e in pair["entries"]] == [
+        "final-state quantity, jaxflex: forward",
+        "final-state quantity, jaxflex: value_and_grad",
+    ]
+    assert pair["n_steps"] == round(TINY.grad_pair_t_final / TINY.dt)
+    assert pair["value_disagreement"] <= 1e-12 and np.all(np.isfinite(pair["gradient"]))
 
 
 def test_monte_carlo_row_checks_samples_against_simulate(monte_carlo_row):
@@ -361,14 +382,27 @@ def test_baselines_agree_with_jaxflex(tmp_path):
     names = [e["name"] for e in entries]
     for text in ("numba RK4 loop", "scipy solve_ivp", "numpy RK4 loop", "python-control"):
         assert any(n.startswith(text) for n in names), text
+    has_diffrax = importlib.util.find_spec("diffrax") is not None
+    assert any(n.startswith("diffrax RK4") for n in names) == has_diffrax
     assert {e["kind"] for e in entries if not e["name"].startswith("jaxflex")} == {"baseline"}
     ivp = next(e for e in entries if e["name"].startswith("scipy solve_ivp"))
     assert ivp["rhs_evaluations"] > 0
     for batch in results["rows"]["batch"]["batches"]:
         assert any(e["name"].startswith("numba RK4 loop, prange") for e in batch["entries"])
     assert results["all_agree"], [c for c in results["agreement"] if not c["ok"]]
+    # The prange batch (compiled by the run) runs the one-trajectory code: bit-identical to it.
+    loop = bench.paper_loop(TINY.batch_t_final, TINY.dt)
+    kern = bench.numba_kernels(loop)
+    lam, k, eps = bench.batch_gains(loop, 3, seed=2)
+    batch = kern.rk4_batch(*bench._numba_args(loop, lam, k, eps), loop.dt, loop.n_steps)
+    for i in range(3):
+        one = kern.rk4_final(*bench._numba_args(loop, lam[i], k[i], eps[i]), loop.dt, loop.n_steps)
+        np.testing.assert_array_equal(batch[i], one)
     kinds = {t["target"].split(":")[0] for t in results["targets"]}
-    assert {"row 1", f"row 2 (batch {TINY.batch_sizes[0]})"} <= kinds
+    assert "row 1" in kinds
+    # The tiny batches are below TARGET_BATCH: only the diffrax comparison (largest batch) is judged.
+    assert (f"row 2 (batch {TINY.batch_sizes[-1]})" in kinds) == has_diffrax
+    assert f"row 2 (batch {TINY.batch_sizes[0]})" not in kinds
     assert json.loads((tmp_path / "bench.json").read_text())["baselines"] is True
 
 
@@ -379,3 +413,156 @@ def test_tune_row_runs_the_command(tmp_path):
     assert row["t_final"] == TINY.tune_t_final
     assert row["command"].startswith("jaxflex tune")
     assert not list(tmp_path.iterdir())  # the run's folder is removed afterwards
+
+
+# --------------------------------------------------------------------------------------
+# The numba kernel, diffrax, the targets and the work-precision study
+
+
+def _trajectory(loop):
+    traj = jax.jit(lambda c, r: jf.simulate(loop.model, c, r, t_final=loop.t_final, dt=loop.dt).x)
+    xs = np.asarray(traj(loop.controller, loop.reference))
+    return xs, np.max(np.abs(xs), axis=0)
+
+
+def test_numba_kernel_is_straight_line_and_equals_simulate(loop):
+    pytest.importorskip("numba")
+    kern = bench.numba_kernels(loop)
+    assert kern.rk4_blocks.targetoptions.get("fastmath") is False
+    # The time loop: local scalars only (no array read, no allocation), the one store per block.
+    body = kern.source.split("for _ in range(every):", 1)[1]
+    assert "np." not in kern.source
+    assert all(line.strip().startswith("out[b + 1, ") for line in body.splitlines() if "[" in line)
+    assert body.count("math.tanh(") == 4 * loop.C.shape[0]  # the controller at each of the 4 stages
+    xs, scale = _trajectory(loop)
+    args = bench._numba_args(loop)
+    assert bench.state_disagreement(kern.rk4_final(*args, loop.dt, loop.n_steps), xs[-1], scale) <= 1e-12
+    stored = kern.rk4_store(*args, loop.dt, loop.n_steps, 10)
+    assert stored.shape == (loop.n_steps // 10 + 1, xs.shape[1])
+    assert bench.state_disagreement(stored, xs[::10], scale) <= 1e-12
+
+
+def test_diffrax_rk4_equals_jaxflex(loop):
+    pytest.importorskip("diffrax")
+    xs, scale = _trajectory(loop)
+    x = np.asarray(bench.diffrax_rk4_final(loop)(loop.controller))
+    assert bench.state_disagreement(x, xs[-1], scale) <= 1e-10
+
+
+def _e(name, median):
+    return {"name": name, "median_s": median, "min_s": median, "runs_s": [median]}
+
+
+def test_targets_judge_the_ratios_of_synthetic_entries():
+    rows = {
+        "single": {
+            "entries": [
+                _e("jaxflex jit, final state", 1.1),
+                _e("numba RK4 loop (allocation-free, scalar, no fastmath)", 1.0),
+                _e("diffrax RK4 (ConstantStepSize, same dt), final state", 2.0),
+            ]
+        },
+        "batch": {
+            "batches": [
+                {"batch": 64, "entries": [_e("jaxflex vmap, one device", 1.0), _e("numba RK4 loop, prange", 1.0)]},
+                {
+                    "batch": 512,
+                    "entries": [
+                        _e("jaxflex vmap, one device", 1.0),
+                        _e("jaxflex vmap, sharded over 2 CPU devices", 0.4),
+                        _e("numba RK4 loop, prange over 2 threads", 1.0),
+                        _e("diffrax RK4 (ConstantStepSize) vmap, one device", 0.8),
+                    ],
+                },
+            ]
+        },
+        "gradient": {
+            "entries": [_e("forward simulation (jaxflex.simulate)", 1.0), _e("value_and_grad of the cost", 2.5)],
+            "like_for_like": {
+                "entries": [
+                    _e("final-state quantity, jaxflex: forward", 1.0),
+                    _e("final-state quantity, jaxflex: value_and_grad", 1.5),
+                    _e("final-state quantity, diffrax RK4: value_and_grad (RecursiveCheckpointAdjoint)", 3.0),
+                ]
+            },
+        },
+        "precision": {
+            "equal_accuracy": [
+                {"accuracy": 1e-6, "ratio_to_jaxflex": {wp.RK45: 40.0, wp.DOP853: 20.0, wp.DIFFRAX_TSIT5: None}}
+            ]
+        },
+    }
+    got = {t["target"]: (t["measured"], t["met"]) for t in bench.evaluate_targets(rows)}
+    assert got == {
+        "row 1: jaxflex jit / numba loop time <= 1.2": (pytest.approx(1.1), True),
+        "row 1: jaxflex jit / diffrax RK4 (same dt) time < 1": (pytest.approx(0.55), True),
+        "row 2 (batch 512): jaxflex vmap, one device / numba prange <= 0.5": (1.0, False),
+        "row 2 (batch 512): jaxflex vmap, sharded over 2 CPU devices / numba prange <= 0.5": (0.4, True),
+        "row 2 (batch 512): jaxflex vmap / diffrax RK4 vmap (one device) < 1": (1.25, False),
+        "row 3: value_and_grad / forward simulation <= 2": (2.5, False),
+        "row 3 (final-state quantity): jaxflex value_and_grad / forward <= 2": (1.5, True),
+        "row 3 (final-state quantity): jaxflex / diffrax RK4 value_and_grad < 1": (0.5, True),
+        f"precision (max error 1e-06): {wp.RK45} / jaxflex time >= 30 (goal)": (40.0, True),
+        f"precision (max error 1e-06): {wp.DOP853} / jaxflex time >= 30 (goal)": (20.0, False),
+        f"precision (max error 1e-06): {wp.DIFFRAX_TSIT5} / jaxflex time > 1": (None, False),
+    }
+
+
+def test_cost_at_interpolates_in_log_log_and_caps_at_the_cheapest_point():
+    p1 = {"setting": 1e-3, "time_s": 1.0, "max_error": 1e-4}
+    p2 = {"setting": 1e-4, "time_s": 10.0, "max_error": 1e-8}
+    cost = wp.cost_at([p1, p2], 1e-6)
+    assert cost["interpolated_s"] == pytest.approx(10**0.5) and not cost["bounded"]
+    assert cost["cheapest_setting"] == 1e-4 and cost["between"] == [1e-3, 1e-4]
+    coarse = wp.cost_at([p1, p2], 1e-3)
+    assert coarse["bounded"] and coarse["interpolated_s"] == 1.0  # the coarsest point already reaches it
+    assert wp.cost_at([p1, p2], 1e-9) is None
+    # A point that is cheaper and accurate enough (timing noise, or a flat adaptive curve) caps the interpolation.
+    p3 = {"setting": 5e-4, "time_s": 0.5, "max_error": 1e-7}
+    assert wp.cost_at([p1, p2, p3], 1e-6)["interpolated_s"] == 0.5
+    records = wp.equal_accuracy({wp.JAXFLEX: {"points": [p1, p2]}, wp.RK45: {"points": [p3]}}, (1e-6,))
+    assert records[0]["ratio_to_jaxflex"] == {wp.JAXFLEX: 1.0, wp.RK45: pytest.approx(0.5 / 10**0.5)}
+
+
+PRECISION = wp.Settings(dts=(4e-3, 2e-3, 1e-3, 5e-4), rtols=(1e-5, 1e-9), control_rtols=(), repeats=1, slow_repeats=1)
+
+
+@pytest.fixture(scope="module")
+def precision():
+    """The work-precision study on 0.1 s: jaxflex, and numba and solve_ivp when installed."""
+    have = all(importlib.util.find_spec(m) is not None for m in ("scipy", "numba", "control"))
+    loop = bench.paper_loop(0.1, 1e-4)
+    return wp.run(loop, PRECISION, baselines=have, simulators=(wp.JAXFLEX, wp.NUMBA, wp.RK45, wp.DOP853)), have
+
+
+def test_work_precision_rk4_errors_fall_at_fourth_order(precision):
+    result, have = precision
+    assert [r["setting"] for r in result["refused_dts"]] == [4e-3]  # beyond RK4's limit, 2.78 ms
+    assert result["max_stable_dt"] == pytest.approx(2.78e-3)
+    jx = result["simulators"][wp.JAXFLEX]
+    errors = [p["max_error"] for p in jx["points"]]
+    assert [p["setting"] for p in jx["points"]] == [2e-3, 1e-3, 5e-4]
+    assert errors == sorted(errors, reverse=True) and errors[-1] < 1e-6
+    assert len(jx["order"]) == 2 and all(3.6 < o < 4.8 for o in jx["order"]), jx["order"]
+    assert [r["accuracy"] for r in result["equal_accuracy"]] == list(wp.ACCURACIES)
+    assert result["equal_accuracy"][0]["ratio_to_jaxflex"][wp.JAXFLEX] == 1.0
+    if not have:
+        return
+    # The same arithmetic: numba's errors are jaxflex's.
+    nb = result["simulators"][wp.NUMBA]
+    np.testing.assert_allclose([p["max_error"] for p in nb["points"]], errors, rtol=1e-3)
+    check = result["reference"]["check"]
+    assert check["disagreement"] <= wp.REFERENCE_TOLERANCE
+    for name in (wp.RK45, wp.DOP853):
+        loose, tight = result["simulators"][name]["points"]
+        assert tight["max_error"] < loose["max_error"] and tight["nfev"] >= loose["nfev"]
+
+
+def test_work_precision_table_and_plot(precision, tmp_path):
+    result, have = precision
+    text = "\n".join(wp.format_lines(result))
+    assert wp.JAXFLEX in text and "order (log2 error ratio per halving of dt)" in text
+    assert "dt 0.004 (beyond RK4's stability limit" in text
+    assert ("at 1e-06: scipy solve_ivp RK45 needs" in text) == have
+    path = wp.plot(result, tmp_path / "work_precision.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
