@@ -795,7 +795,13 @@ def _problem(t_final: float | None) -> Any:
     return tuning.default_problem() if t_final is None else tuning.default_problem(t_final=t_final)
 
 
-def _gradient_job(problem: Any, space: Any, sizes: Sizes) -> dict[str, Any]:
+SLEW_FD_STEP = 1e-6
+"""Central-difference step of the default (slew) job: its slew-time term takes a running maximum over
+the samples, so the cost is smooth only piecewise in log T; the FD_STEP of 1e-5 straddles a kink at
+the job's start (FD 0.4457 against 0.4372, which FD reaches at steps of 1e-6 and 1e-7)."""
+
+
+def _gradient_job(problem: Any, space: Any, sizes: Sizes, fd_step: float = FD_STEP) -> dict[str, Any]:
     """Row 3 for one tuning job: a forward simulation, the forward cost, ``value_and_grad`` of the cost
     the tuner's way (``tuning.gradient.value_and_grad(problem, space)``, ``"auto"``) and the other
     mode, and central differences of all parameters."""
@@ -819,12 +825,12 @@ def _gradient_job(problem: Any, space: Any, sizes: Sizes) -> dict[str, Any]:
     forward_sim = jax.jit(response)
     forward_cost = jax.jit(cost)
     grads = {m: jax.jit(tuning.gradient.value_and_grad(problem, space, m)) for m in (tuner_mode, other_mode)}
-    basis = np.eye(n_params) * FD_STEP
+    basis = np.eye(n_params) * fd_step
     probes = [theta0 + sign * basis[i] for i in range(n_params) for sign in (1.0, -1.0)]
 
     def central_differences():
         values = [forward_cost(p) for p in probes]
-        return jnp.stack([(values[2 * i] - values[2 * i + 1]) / (2 * FD_STEP) for i in range(n_params)])
+        return jnp.stack([(values[2 * i] - values[2 * i + 1]) / (2 * fd_step) for i in range(n_params)])
 
     out: dict[str, Any] = {
         "t_final": problem.t_final,
@@ -833,7 +839,7 @@ def _gradient_job(problem: Any, space: Any, sizes: Sizes) -> dict[str, Any]:
         "n_params": n_params,
         "params": list(space.names()),
         "tuner_gradient": tuner_mode,
-        "fd_step": FD_STEP,
+        "fd_step": fd_step,
         "entries": [],
     }
     c, _ = compile_time(lambda: forward_sim(theta0))
@@ -890,7 +896,7 @@ def row_gradient(sizes: Sizes, like_for_like: Loop | None = None, baselines: boo
     from tuning.structures import slew_problem, structure_space
 
     slew = slew_problem() if sizes.grad_slew_t_final is None else slew_problem(t_final=sizes.grad_slew_t_final)
-    out = _gradient_job(slew, structure_space(slew, tune_eps=True), sizes)
+    out = _gradient_job(slew, structure_space(slew, tune_eps=True), sizes, SLEW_FD_STEP)
     out["job"] = "default tuning job (collocated SMC on a quintic slew, jaxflex tune)"
     paper = _problem(sizes.grad_t_final)
     out["paper_job"] = _gradient_job(paper, tuning.gain_space(paper), sizes)
