@@ -477,7 +477,12 @@ def test_targets_judge_the_ratios_of_synthetic_entries():
             ]
         },
         "gradient": {
+            "tuner_gradient": "forward",
             "entries": [_e("forward simulation (jaxflex.simulate)", 1.0), _e("value_and_grad of the cost", 2.5)],
+            "paper_job": {
+                "tuner_gradient": "reverse",
+                "entries": [_e("forward simulation (jaxflex.simulate)", 2.0), _e("value_and_grad of the cost", 3.0)],
+            },
             "like_for_like": {
                 "entries": [
                     _e("final-state quantity, jaxflex: forward", 1.0),
@@ -499,8 +504,8 @@ def test_targets_judge_the_ratios_of_synthetic_entries():
         "row 2 (batch 512): jaxflex vmap, one device / numba prange <= 0.5": (1.0, False),
         "row 2 (batch 512): jaxflex vmap, sharded over 2 CPU devices / numba prange <= 0.5": (0.4, True),
         "row 2 (batch 512): jaxflex vmap / diffrax RK4 vmap (one device) < 1": (1.25, False),
-        "row 3: value_and_grad / forward simulation <= 2": (2.5, False),
-        "row 3 (final-state quantity): jaxflex value_and_grad / forward <= 2": (1.5, True),
+        "row 3 (default job): value_and_grad (forward mode, the tuner's) / forward simulation <= 2": (2.5, False),
+        "row 3 (paper's job): value_and_grad (reverse mode, the tuner's) / forward simulation <= 2": (1.5, True),
         "row 3 (final-state quantity): jaxflex / diffrax RK4 value_and_grad < 1": (0.5, True),
         f"precision (max error 1e-06): {wp.RK45} / jaxflex time >= 30 (goal)": (40.0, True),
         f"precision (max error 1e-06): {wp.DOP853} / jaxflex time >= 30 (goal)": (20.0, False),

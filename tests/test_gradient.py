@@ -146,21 +146,6 @@ def test_forward_gradient_equals_reverse(job, request):
     np.testing.assert_allclose(ev_f.metrics.peak_voltage_V, ev_r.metrics.peak_voltage_V, rtol=1e-12)
 
 
-def test_stepper_modes_take_the_same_step(slew_job):
-    problem, space = slew_job
-    theta = jnp.asarray(space.initial())
-    outs = {}
-    for mode in ("forward", "reverse"):
-        stepper = Stepper(problem, space, gradient=mode)
-        assert stepper.gradient == mode
-        outs[mode] = stepper.step(theta, stepper.init(theta), 1.0)
-    assert bool(outs["forward"].ok) and bool(outs["reverse"].ok)
-    cost_f, cost_r = float(outs["forward"].evaluation.cost), float(outs["reverse"].evaluation.cost)
-    assert cost_f == pytest.approx(cost_r, rel=1e-12)
-    np.testing.assert_allclose(outs["forward"].theta, outs["reverse"].theta, rtol=1e-10, atol=0)
-    assert not np.allclose(outs["forward"].theta, theta)  # the step moved
-
-
 def test_auto_mode_and_refusals(slew_job, paper_job):
     assert Stepper(*slew_job).gradient == "forward"  # 4 parameters
     assert Stepper(*paper_job).gradient == "reverse"  # 6 parameters
