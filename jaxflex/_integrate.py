@@ -125,18 +125,24 @@ def n_tangents(tangents: Any) -> int:
     return int(leaves[0].shape[0]) if leaves else 0
 
 
+def _command(controller, reference, dt, noise, dtype):
+    """(step index i, state x) -> the controller's (u, aux) at t = i dt on the measured state: what a
+    stored sample records (the recorders and ``trajectory_from_states``)."""
+
+    def command(i, x):
+        measured = x if noise is None else x + noise.at(i, x.shape, dtype)
+        return controller(i.astype(dtype) * dt, measured, reference)
+
+    return command
+
+
 def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *, n_steps, record, unroll):
     """The RK4 loop. With ``tangents`` = (d_controller, d_reference) (leading axis p) the state is
     X = [x | dx_1 .. dx_p], shape (n_x, 1 + p): the forward sensitivities ride along in the same
     stages, the controller differentiated by ``jax.jvp`` at each stage (``simulate_jvp``)."""
     A_p, B_p = plant.A, plant.B
     dtype = x0.dtype
-
-    def measured(i, x):
-        return x if noise is None else x + noise.at(i, x.shape, dtype)
-
-    def command(i, x):
-        return controller(i.astype(dtype) * dt, measured(i, x), reference)
+    command = _command(controller, reference, dt, noise, dtype)
 
     def rhs(t, x, nz, stage):
         u, _ = controller(t, x if nz is None else x + nz, reference)
@@ -580,10 +586,6 @@ def trajectory_from_states(
     reference = as_reference(reference, dtype)
     u_limit = _as_limit(u_limit, plant.n_inputs, dtype)
     dt = jnp.asarray(dt, dtype=dtype)
-
-    def command(i, x):
-        measured = x if noise is None else x + noise.at(i, x.shape, dtype)
-        return controller(i.astype(dtype) * dt, measured, reference)
-
+    command = _command(controller, reference, dt, noise, dtype)
     loop = _Loop(plant.C, reference, dt, (xs.shape[0] - 1) * int(save_every), xs[0], u_limit, command)
     return Store(int(save_every)).finish(loop, (), xs[-1], xs[1:])
