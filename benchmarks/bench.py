@@ -1505,17 +1505,32 @@ def _flat_entries(results: dict[str, Any]) -> list[dict[str, Any]]:
     for b in (rows.get("batch") or {}).get("batches", []):
         for e in b["entries"]:
             add("batch", e, int(b["batch"]))
-    for row in ("gradient", "monte_carlo"):
-        for e in (rows.get(row) or {}).get("entries", []):
-            add(row, e)
-    for e in (((rows.get("gradient") or {}).get("paper_job")) or {}).get("entries", []):
-        add("gradient", {**e, "name": "paper's job: " + e["name"]})
+    gradient = rows.get("gradient") or {}
+    if gradient and "job" not in gradient:
+        # A run from before row 3 timed two jobs: its row 3 is the paper's job in reverse mode.
+        gradient = {"paper_job": {**gradient, "entries": [_legacy_paper_entry(e) for e in gradient["entries"]]}}
+    for e in gradient.get("entries", []):
+        add("gradient", e)
+    for e in (rows.get("monte_carlo") or {}).get("entries", []):
+        add("monte_carlo", e)
+    paper = gradient.get("paper_job") or {}
+    for e in paper.get("entries", []):
+        add("gradient", {**e, "name": f"paper's job (T = {paper.get('t_final', 0):g} s): " + e["name"]})
     for e in ((rows.get("gradient") or {}).get("like_for_like") or {}).get("entries", []):
         add("gradient", e)
     tune = rows.get("tune")
-    if tune:
-        add("tune", {"name": tune["command"], "kind": "jaxflex", "median_s": tune["wall_s"]})
+    if tune:  # the horizon names the job: `jaxflex tune`'s default job has changed between versions
+        name = f"{tune['command']} (T = {tune['t_final']:g} s, dt = {tune['dt']:g} s)"
+        add("tune", {"name": name, "kind": "jaxflex", "median_s": tune["wall_s"]})
     return out
+
+
+_LEGACY_PAPER_NAMES = {"value_and_grad of the cost": "value_and_grad of the cost, reverse mode (the tuner's)"}
+"""Row 3 entry names of runs from before the row timed both tuning jobs and both gradient modes."""
+
+
+def _legacy_paper_entry(e: dict[str, Any]) -> dict[str, Any]:
+    return {**e, "name": _LEGACY_PAPER_NAMES.get(e["name"], e["name"])}
 
 
 def _plain(value: Any) -> Any:

@@ -10,11 +10,17 @@ model (``build_model``) -> state-feedback decoupling (``decouple``) -> controlle
 Float64 is enabled on import (``jax_enable_x64``), because the decoupling gains span
 about 15 orders of magnitude (README, Model notes 13). Set ``JAXFLEX_ENABLE_X64=0``
 before the import to leave JAX's precision setting alone.
+
+The import also raises XLA:CPU's small-loop threshold in ``XLA_FLAGS`` so that one trajectory's
+RK4 loop compiles as one function (``jaxflex._xla``; README, Performance): import jaxflex before
+computing anything with JAX, or set ``JAXFLEX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` alone.
 """
 
 import os as _os
 
 import jax as _jax
+
+from . import _xla as _xla  # first: adds the small-loop option to XLA_FLAGS before anything computes
 
 if _os.environ.get("JAXFLEX_ENABLE_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)

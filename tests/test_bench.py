@@ -226,9 +226,12 @@ def test_compare_matches_entries_by_row_batch_and_name():
                     {"batch": 4, "entries": [entry("jaxflex vmap, one device", 2.0)]},
                 ]
             },
-            "tune": {"command": "jaxflex tune --out DIR --quiet", "wall_s": 10.0},
+            "tune": {"command": "jaxflex tune --out DIR --quiet", "wall_s": 10.0, "t_final": 10.0, "dt": 1e-3},
+            # A run from before row 3 timed two jobs: its row 3 is the paper's job, reverse mode.
+            "gradient": {"t_final": 40.0, "entries": [entry("value_and_grad of the cost", 2.0)]},
         },
     }
+    vjp = "value_and_grad of the cost, reverse mode (the tuner's)"
     new = {
         "sizes": {"label": "quick"},
         "rows": {
@@ -241,7 +244,12 @@ def test_compare_matches_entries_by_row_batch_and_name():
                     {"batch": 4, "entries": [entry("jaxflex vmap, one device", 1.0, "jaxflex")]},
                 ]
             },
-            "tune": {"command": "jaxflex tune --out DIR --quiet", "wall_s": 9.0},
+            "tune": {"command": "jaxflex tune --out DIR --quiet", "wall_s": 9.0, "t_final": 10.0, "dt": 1e-3},
+            "gradient": {
+                "job": "default",
+                "entries": [entry("value_and_grad of the cost, forward mode (the tuner's)", 0.1, "jaxflex")],
+                "paper_job": {"t_final": 40.0, "entries": [entry(vjp, 1.6, "jaxflex")]},
+            },
         },
     }
     comp = bench.compare_results(old, new)
@@ -249,8 +257,10 @@ def test_compare_matches_entries_by_row_batch_and_name():
     assert ratios[("single", None, "jaxflex jit, final state")] == pytest.approx(1.2)
     assert ratios[("batch", 2, "jaxflex vmap, one device")] == pytest.approx(1.05)
     assert ratios[("batch", 4, "jaxflex vmap, one device")] == pytest.approx(0.5)
-    assert ratios[("tune", None, "jaxflex tune --out DIR --quiet")] == pytest.approx(0.9)
-    assert [e["name"] for e in comp["only_old"]] == [probe] and not comp["only_new"]
+    assert ratios[("tune", None, "jaxflex tune --out DIR --quiet (T = 10 s, dt = 0.001 s)")] == pytest.approx(0.9)
+    assert ratios[("gradient", None, f"paper's job (T = 40 s): {vjp}")] == pytest.approx(0.8)
+    assert [e["name"] for e in comp["only_old"]] == [probe]
+    assert [e["name"] for e in comp["only_new"]] == ["value_and_grad of the cost, forward mode (the tuner's)"]
     # Only jaxflex entries are judged: numba 1.5x slower is another library's loop.
     assert [m["name"] for m in comp["slower"]] == ["jaxflex jit, final state"]
     assert comp["max_jaxflex_ratio"] == pytest.approx(1.2) and comp["sizes_match"]
