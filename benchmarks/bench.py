@@ -800,16 +800,30 @@ SLEW_FD_STEP = 1e-6
 the samples, so the cost is smooth only piecewise in log T; the FD_STEP of 1e-5 straddles a kink at
 the job's start (FD 0.4457 against 0.4372, which FD reaches at steps of 1e-6 and 1e-7)."""
 
+SLEW_LOG_T_SHIFT = 1e-4
+"""The default job's gradients are taken 1e-4 off its start in log T. The start, T = 0.8 s, is a
+multiple of the RK4 stage spacing dt/2: one stage samples the slew's end exactly, where r''(t; T) has
+a kink in T, so the derivative there depends on the round-off of that stage's tau (jnp.clip's tie
+rule gives the mean of the two sides; a tau one ulp inside gives the inner side: the two gradient
+modes, compiled differently, differed by 9e-3 there and agree to 1e-13 1e-4 away). Kinks recur every
+dt/2 = 2.5e-4 s (3.1e-4 in log T); 1e-4 is well inside one piece for the 1e-6 FD step."""
 
-def _gradient_job(problem: Any, space: Any, sizes: Sizes, fd_step: float = FD_STEP) -> dict[str, Any]:
+
+def _gradient_job(
+    problem: Any, space: Any, sizes: Sizes, fd_step: float = FD_STEP, shift: dict[str, float] | None = None
+) -> dict[str, Any]:
     """Row 3 for one tuning job: a forward simulation, the forward cost, ``value_and_grad`` of the cost
     the tuner's way (``tuning.gradient.value_and_grad(problem, space)``, ``"auto"``) and the other
-    mode, and central differences of all parameters."""
+    mode, and central differences of all parameters, at the tuner's start moved by ``shift``
+    (parameter name -> added to that parameter)."""
     import tuning
     from tuning.cost import evaluate, simulate_response
     from tuning.gradient import resolve_gradient
 
     theta0 = jnp.asarray(space.initial())
+    names = list(space.names())
+    for name, delta in (shift or {}).items():
+        theta0 = theta0.at[names.index(name)].add(delta)
     n_params = int(theta0.shape[0])
     tuner_mode = resolve_gradient("auto", n_params, robust=False, custom_cost=False)
     other_mode = "reverse" if tuner_mode == "forward" else "forward"
@@ -840,6 +854,7 @@ def _gradient_job(problem: Any, space: Any, sizes: Sizes, fd_step: float = FD_ST
         "params": list(space.names()),
         "tuner_gradient": tuner_mode,
         "fd_step": fd_step,
+        "shift": dict(shift or {}),
         "entries": [],
     }
     c, _ = compile_time(lambda: forward_sim(theta0))
@@ -896,7 +911,7 @@ def row_gradient(sizes: Sizes, like_for_like: Loop | None = None, baselines: boo
     from tuning.structures import slew_problem, structure_space
 
     slew = slew_problem() if sizes.grad_slew_t_final is None else slew_problem(t_final=sizes.grad_slew_t_final)
-    out = _gradient_job(slew, structure_space(slew, tune_eps=True), sizes, SLEW_FD_STEP)
+    out = _gradient_job(slew, structure_space(slew, tune_eps=True), sizes, SLEW_FD_STEP, {"log_T": SLEW_LOG_T_SHIFT})
     out["job"] = "default tuning job (collocated SMC on a quintic slew, jaxflex tune)"
     paper = _problem(sizes.grad_t_final)
     out["paper_job"] = _gradient_job(paper, tuning.gain_space(paper), sizes)

@@ -221,10 +221,16 @@ def evaluate(
     return evaluate_trajectory(problem, traj, reference)
 
 
-def evaluate_trajectory(problem: TuningProblem, traj: jf.Trajectory, reference: Any = None) -> Evaluation:
+def evaluate_trajectory(
+    problem: TuningProblem, traj: jf.Trajectory, reference: Any = None, slew: float | None = None
+) -> Evaluation:
     """``evaluate`` of a response already simulated (``traj``: ``simulate_response``'s, or
-    ``jf.trajectory_from_states`` of its states); ``reference`` is the one it tracked."""
-    slew = fixed_slew(problem, reference)
+    ``jf.trajectory_from_states`` of its states); ``reference`` is the one it tracked.
+
+    ``slew``: the joint move [m] (default ``fixed_slew(problem, reference)``, or the traced
+    ``jf.slew(traj)`` where the reference is traced); pass it to evaluate under a ``jit`` whose
+    reference is a closed-over constant (which the trace turns into tracers)."""
+    slew = fixed_slew(problem, reference) if slew is None else slew
     slew = jf.slew(traj) if slew is None else slew
     terms = cost_terms(problem, traj, slew)
     metrics = jf.trajectory_metrics(traj, problem.spec.settle_tol, tip_tol_m=problem.spec.recorder_tip_tol_m)

@@ -40,7 +40,7 @@ import numpy as np
 import jaxflex as jf
 
 from .checkpoint import Checkpointer, fingerprint
-from .cost import RISKS, Evaluation, evaluate
+from .cost import RISKS, Evaluation, evaluate_trajectory, fixed_slew, simulate_response
 from .gradient import check_gradient
 from .problem import TuningProblem
 from .space import Space, as_controller, gain_space, smc_gains
@@ -127,7 +127,11 @@ def summarize(
     ``feasible``.
     """
     controller = as_controller(problem, controller)
-    ev: Evaluation = jax.device_get(evaluate(problem, controller, plant, reference))
+    traj = simulate_response(problem, controller, plant, reference)  # eager checks, the jitted loop
+    # The cost and metrics as one program (op by op, each of their ~200 operations would be
+    # compiled on its own: ~5 s per summary on a 2-core CPU); the reference stays concrete.
+    slew = fixed_slew(problem, reference)
+    ev: Evaluation = jax.device_get(jax.jit(lambda tr: evaluate_trajectory(problem, tr, reference, slew))(traj))
     m = ev.metrics
     settle = float(m.settle_time_s)
     slew_t = float(m.slew_time_s)

@@ -17,6 +17,7 @@ State x = [q, q'];  x' = A x + B u,  y = C x  with  y = [L theta, phi_1(L) a_1, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -156,7 +157,10 @@ def build_model(
     return model
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
 def _build(p: LinkParams, n_elements: int, n_modes: int, pzt_cross_stiffness: bool) -> Model:
+    # One compiled program per (n_elements, n_modes, flag): called eagerly, its ~150 operations
+    # would each be compiled and dispatched on their own (~6 s per build on a 2-core CPU).
     dtype = jnp.result_type(p.rho)
     rho_s = p.rho * p.S
     ei = p.E * p.I
