@@ -70,8 +70,10 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
     # Before: "interrupted", then a segfault (exit 139) in most tries: the interpreter tore
     # itself down under XLA's still-running compilation thread.
     cfg = tmp_path / "long.toml"
-    cfg.write_text("[problem]\nt_final = 10.0\ndt = 1e-3\n[tuner]\niterations = 50\n")
-    delays = (5.0, 8.0)  # after the header line: inside the first step's compilation (~10 s)
+    # Iterations enough that the run is still going whenever the signal lands (the 50 of a faster
+    # build finished before a signal at 5 s).
+    cfg.write_text("[problem]\nt_final = 10.0\ndt = 1e-3\n[tuner]\niterations = 100000\n")
+    delays = (4.0, 6.0)  # after the header line: in the first step's compilation or the steps after it
     procs = []
     for i, _ in enumerate(delays):
         argv = [sys.executable, "-m", "jaxflex.cli", "tune", "--config", cfg, "--out", tmp_path / f"run{i}", "--quiet"]
