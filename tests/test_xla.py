@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import pathlib
@@ -86,9 +87,12 @@ def test_one_trajectory_compiles_as_one_kernel_with_the_same_numbers():
     on = _run({})
     off = _run({_xla.OPT_OUT: "1"})
     assert OPTION in on["flags"] and OPTION not in off["flags"]
-    # One trajectory's RK4 loop is one compiled function with the option and dispatched kernels
-    # without it; a batch of 8 moves more than the threshold per step and is left as it was.
-    assert on["one_kernel"] and not off["one_kernel"]
+    # One trajectory's RK4 loop is one compiled function with the option (and, on jaxlib < 0.12,
+    # dispatched kernels without it: jax 0.12's own default already compiles this short loop as
+    # one); a batch of 8 moves more than the threshold per step and is left as it was.
+    assert on["one_kernel"]
+    if _xla._version(importlib.metadata.version("jaxlib"))[:2] < (0, 12):
+        assert not off["one_kernel"]
     assert not on["batch_one_kernel"] and not off["batch_one_kernel"]
     x_on, x_off = np.asarray(on["x"]), np.asarray(off["x"])
     scale = np.abs(x_off).max(axis=0)
