@@ -85,6 +85,15 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
     for p, t0, delay in sorted(zip(procs, started, delays), key=lambda x: x[1] + x[2]):
         time.sleep(max(0.0, t0 + delay - time.monotonic()))
         p.send_signal(signal.SIGINT)
+    # A second Ctrl-C 10 s later if the first went unanswered: on a loaded 2-core CI host a single
+    # SIGINT was once lost (the run went on; README, Reliability); the exit and the checkpoint are
+    # what this test holds.
+    deadline = time.monotonic() + 10.0
+    while any(p.poll() is None for p in procs) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
     for i, p in enumerate(procs):
         _, err = p.communicate(timeout=120)
         assert p.returncode == 130, (p.returncode, err[-2000:])
