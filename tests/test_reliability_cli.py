@@ -73,11 +73,14 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
     # Iterations enough that the run is still going whenever the signal lands (the 50 of a faster
     # build finished before a signal at 5 s).
     cfg.write_text("[problem]\nt_final = 10.0\ndt = 1e-3\n[tuner]\niterations = 100000\n")
-    delays = (4.0, 6.0)  # after the header line: in the first step's compilation or the steps after it
+    delays = (10.0, 14.0)  # after the header line: in the first step's compilation or the steps after it
     procs = []
     for i, _ in enumerate(delays):
         argv = [sys.executable, "-m", "jaxflex.cli", "tune", "--config", cfg, "--out", tmp_path / f"run{i}", "--quiet"]
-        procs.append(subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()))
+        # SIGINT back to its default in the child: a suite started in the background of a
+        # non-interactive shell inherits SIGINT ignored, and Python then installs no handler.
+        procs.append(subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+                                      preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)))  # fmt: skip
     started = []
     for p in procs:
         assert p.stdout.readline().startswith("jaxflex tune:")  # printed just before tuning starts
@@ -85,15 +88,6 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
     for p, t0, delay in sorted(zip(procs, started, delays), key=lambda x: x[1] + x[2]):
         time.sleep(max(0.0, t0 + delay - time.monotonic()))
         p.send_signal(signal.SIGINT)
-    # A second Ctrl-C 10 s later if the first went unanswered: on a loaded 2-core CI host a single
-    # SIGINT was once lost (the run went on; README, Reliability); the exit and the checkpoint are
-    # what this test holds.
-    deadline = time.monotonic() + 10.0
-    while any(p.poll() is None for p in procs) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
     for i, p in enumerate(procs):
         _, err = p.communicate(timeout=120)
         assert p.returncode == 130, (p.returncode, err[-2000:])
