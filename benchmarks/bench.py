@@ -485,6 +485,27 @@ def jaxflex_batch(loop: Loop) -> Callable:
     return jax.jit(jax.vmap(jaxflex_final_state(loop), in_axes=(batch_axes(loop), None)))
 
 
+def jaxflex_simulate_batch(loop: Loop) -> Callable:
+    """jit(controllers -> final states) of ``jaxflex.simulate_batch`` (state-major) over
+    ``batch_controllers``: the same results as ``jaxflex_batch``."""
+    record = jf.Store(loop.n_steps)
+
+    def run(controllers: Any, reference: Any) -> jax.Array:
+        traj = jf.simulate_batch(
+            loop.model,
+            controllers,
+            reference,
+            axes=batch_axes(loop),
+            t_final=loop.t_final,
+            dt=loop.dt,
+            u_limit=loop.u_limit,
+            record=record,
+        )
+        return traj.x[:, -1]
+
+    return jax.jit(run)
+
+
 def batch_gains(loop: Loop, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """n gain sets around the paper's: lam and k log-uniform within a factor 2, eps = k / 1000.
 
@@ -693,15 +714,17 @@ def _sharded_args(arrays: Sequence[np.ndarray]) -> tuple[list[Any], int]:
 
 BATCH_NOTE = (
     "the earlier 'probe: state-major batched RK4, one device (not jaxflex API)' entry was a second JAX RK4 loop "
-    "and is removed: every JAX entry runs jaxflex.simulate"
+    "and is removed: every JAX entry runs jaxflex.simulate or jaxflex.simulate_batch (the same RK4 loop, "
+    "state-major)"
 )
 
 
 def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
-    """Row 2: batches with different gains; vmap of ``jf.simulate`` over controllers (one device /
-    sharded) against numba prange."""
+    """Row 2: batches with different gains; vmap of ``jf.simulate`` over controllers and
+    ``jf.simulate_batch`` of them (one device / sharded) against numba prange."""
     out: dict[str, Any] = {"n_steps": loop.n_steps, "t_final": loop.t_final, "batches": [], "note": BATCH_NOTE}
     vmapped = jaxflex_batch(loop)
+    state_major = jaxflex_simulate_batch(loop)
     ref = loop.reference
     rk4_batch = numba_kernels(loop).rk4_batch if baselines else None
     diffrax_batch = _diffrax_batch_fns(loop) if baselines else None
@@ -721,19 +744,18 @@ def row_batch(loop: Loop, sizes: Sizes, baselines: bool) -> dict[str, Any]:
         t = time_call(lambda ctrls=ctrls: vmapped(ctrls, ref), sizes.slow_repeats, warmup=0)
         res["entries"].append(_entry("jaxflex vmap, one device", t, compile_s=c, disagreement=0.0))
         sharded, n_dev = _sharded_args([lam, k, eps])
-        if sharded:
-            sharded_ctrls = loop.controller.replace(gains=jf.SMCGains(*sharded))
-            c, x = compile_time(lambda sc=sharded_ctrls: vmapped(sc, ref))
-            t = time_call(lambda sc=sharded_ctrls: vmapped(sc, ref), sizes.slow_repeats, warmup=0)
-            res["entries"].append(
-                _entry(
-                    f"jaxflex vmap, sharded over {n_dev} CPU devices",
-                    t,
-                    compile_s=c,
-                    disagreement=state_disagreement(x, x_ref, scale),
+        sharded_ctrls = loop.controller.replace(gains=jf.SMCGains(*sharded)) if sharded else None
+        for label, fn in (("jaxflex vmap", vmapped), ("jaxflex simulate_batch (state-major)", state_major)):
+            runs = [("one device", ctrls)] if fn is state_major else []
+            if sharded:
+                runs.append((f"sharded over {n_dev} CPU devices", sharded_ctrls))
+            for where, cs in runs:
+                c, x = compile_time(lambda cs=cs, fn=fn: fn(cs, ref))
+                t = time_call(lambda cs=cs, fn=fn: fn(cs, ref), sizes.slow_repeats, warmup=0)
+                res["entries"].append(
+                    _entry(f"{label}, {where}", t, compile_s=c, disagreement=state_disagreement(x, x_ref, scale))
                 )
-            )
-        else:
+        if not sharded:
             res["sharded_note"] = (
                 f"JAX sees {n_dev} device(s): start with --cpu-devices N (N > 1 dividing the batch) to shard"
             )
@@ -1156,7 +1178,12 @@ def evaluate_targets(rows: dict[str, Any]) -> list[dict[str, Any]]:
         nb = _by_name(batch["entries"], "numba RK4 loop, prange")
         lim = TARGETS["batch_vs_numba_prange"]
         if nb and batch["batch"] >= TARGET_BATCH:
-            for prefix in ("jaxflex vmap, one device", "jaxflex vmap, sharded"):
+            for prefix in (
+                "jaxflex vmap, one device",
+                "jaxflex vmap, sharded",
+                "jaxflex simulate_batch (state-major), one device",
+                "jaxflex simulate_batch (state-major), sharded",
+            ):
                 jx = _by_name(batch["entries"], prefix)
                 if jx:
                     r = jx["median_s"] / nb["median_s"]
@@ -1555,6 +1582,14 @@ def _plain(value: Any) -> Any:
     return json.loads(json.dumps(value))
 
 
+def _sizes_match(old: Any, new: Any) -> bool:
+    """Whether two runs' sizes agree on every setting both record (a later bench records settings of
+    rows an earlier one did not have)."""
+    old, new = _plain(old) or {}, _plain(new) or {}
+    shared = old.keys() & new.keys()
+    return bool(shared) and all(old[key] == new[key] for key in shared)
+
+
 def compare_results(old: dict[str, Any], new: dict[str, Any], tolerance: float = COMPARE_TOLERANCE) -> dict[str, Any]:
     """Match the entries of two runs by row, batch size and name; ratio = new median / old median
     (``min_ratio``: the same of the fastest runs, less sensitive to a load spike).
@@ -1594,7 +1629,7 @@ def compare_results(old: dict[str, Any], new: dict[str, Any], tolerance: float =
         "old_load_average": [old.get("load_average_start"), old.get("load_average_end")],
         "old_wall_s": old.get("wall_s"),
         "old_cpu": old_machine.get("cpu"),
-        "sizes_match": _plain(old.get("sizes")) == _plain(new.get("sizes")),
+        "sizes_match": _sizes_match(old.get("sizes"), new.get("sizes")),
         "tolerance": tolerance,
         "entries": matched,
         "only_old": list(old_entries.values()),

@@ -36,6 +36,7 @@ from ._integrate import check_step_size as check_step_size
 from ._integrate import closed_loop_jacobian as closed_loop_jacobian
 from ._integrate import max_stable_dt as max_stable_dt
 from ._integrate import simulate as simulate
+from ._integrate import simulate_batch as simulate_batch
 from ._integrate import simulate_jvp as simulate_jvp
 from ._integrate import trajectory_from_states as trajectory_from_states
 from ._metrics import Metrics as Metrics
@@ -134,6 +135,7 @@ __all__ = [
     "relative_degrees",
     "settle_time",
     "simulate",
+    "simulate_batch",
     "simulate_jvp",
     "slew",
     "slew_time",

@@ -20,6 +20,7 @@ refuses a step size beyond that limit and says which one to use.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -136,19 +137,33 @@ def _command(controller, reference, dt, noise, dtype):
     return command
 
 
-def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *, n_steps, record, unroll):
+def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *, n_steps, record, unroll, batch=None):
     """The RK4 loop. With ``tangents`` = (d_controller, d_reference) (leading axis p) the state is
     X = [x | dx_1 .. dx_p], shape (n_x, 1 + p): the forward sensitivities ride along in the same
-    stages, the controller differentiated by ``jax.jvp`` at each stage (``simulate_jvp``)."""
+    stages, the controller differentiated by ``jax.jvp`` at each stage (``simulate_jvp``).
+    With ``batch`` (a ``_Batch``: which leaves carry a leading batch axis) the state is
+    state-major, shape (n_x, B), and the recorder runs vmapped per trajectory
+    (``simulate_batch``)."""
     A_p, B_p = plant.A, plant.B
     dtype = x0.dtype
     command = _command(controller, reference, dt, noise, dtype)
 
+    if batch is None:
+        law = lambda t, x: controller(t, x, reference)[0]  # noqa: E731
+        lim, w = u_limit, b_w
+    else:  # state-major: x is (n_x, B), the controller vmapped over the batch's last axis
+        controller, reference = batch.batch_last(controller, reference)
+        c_axes, r_axes = batch.axes(controller, reference)
+        law = lambda t, x: jax.vmap(  # noqa: E731
+            lambda c, r, z: c(t, z, r)[0], in_axes=(c_axes, r_axes, 1), out_axes=1
+        )(controller, reference, x)
+        lim, w = u_limit[:, None], None if b_w is None else b_w[:, None]
+
     def rhs(t, x, nz, stage):
-        u, _ = controller(t, x if nz is None else x + nz, reference)
-        # Plain dots: under vmap each becomes one (n, k) x (k, B) matrix product per stage.
-        xdot = A_p @ x + B_p @ jnp.clip(u, -u_limit, u_limit)
-        return (xdot if b_w is None else xdot + b_w), u
+        u = law(t, x if nz is None else x + (nz if batch is None else nz[:, None]))
+        # Plain dots: under vmap, or state-major, each is one (n, k) x (k, B) matrix product per stage.
+        xdot = A_p @ x + B_p @ jnp.clip(u, -lim, lim)
+        return (xdot if w is None else xdot + w), u
 
     table = None
     if tangents is not None:
@@ -195,7 +210,17 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
         k4, _ = rhs(t + dt, x + dt * k3, nz, stage(2))
         return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), u
 
-    loop = _Loop(plant.C, reference, dt, n_steps, x0, u_limit, command)
+    if batch is None:
+        loop = _Loop(plant.C, reference, dt, n_steps, x0, u_limit, command)
+        init, update, emit, finish = (
+            functools.partial(method, loop) for method in (record.init, record.update, record.emit, record.finish)
+        )
+        X0 = x0
+    else:
+        init, update, emit, finish = _batched_recorder(
+            plant, controller, reference, x0, u_limit, dt, noise, n_steps, record, batch
+        )
+        X0 = (x0.T if batch.x0 else jnp.broadcast_to(x0[:, None], (x0.shape[0], batch.size))).astype(dtype)
 
     def step(carry, i):
         x, rc = carry
@@ -204,10 +229,10 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
             row = (table[0][i], jax.lax.dynamic_index_in_dim(table[1], i, axis=1, keepdims=False))
         x_new, u = rk4(i, x, row)
         if tangents is None:
-            rc = record.update(loop, rc, i, x, x_new, u)
+            rc = update(rc, i, x, x_new, u)
         return (x_new, rc), None
 
-    carry0 = (x0, record.init(loop))
+    carry0 = (X0, init())
     if tangents is not None:
         carry0 = (jnp.concatenate([x0[:, None], jnp.zeros((x0.shape[0], n_tangents(tangents)), dtype)], axis=1), ())
     steps = jnp.arange(n_steps, dtype=jnp.int32)
@@ -219,25 +244,93 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
 
         def flat(carry, i):
             carry, _ = step(carry, i)
-            return carry, record.emit(loop, carry[1], carry[0])
+            return carry, emit(carry[1], carry[0])
 
         (x, rc), emitted = jax.lax.scan(flat, carry0, steps, unroll=unroll)
     else:
 
         def block(carry, idx):
             carry, _ = jax.lax.scan(step, carry, idx, unroll=unroll)
-            return carry, record.emit(loop, carry[1], carry[0])
+            return carry, emit(carry[1], carry[0])
 
         (x, rc), emitted = jax.lax.scan(block, carry0, steps.reshape(n_steps // every, every))
     if tangents is None:
-        return record.finish(loop, rc, x, emitted)
+        return finish(rc, x, emitted)
     # emitted: (n_saved - 1, n_x, 1 + p); the tangents of x0 are zero.
-    traj = record.finish(loop, rc, x[:, 0], emitted[:, :, 0])
+    traj = finish(rc, x[:, 0], emitted[:, :, 0])
     dx = jnp.moveaxis(emitted[:, :, 1:], 2, 0)
     return traj, jnp.concatenate([jnp.zeros_like(dx[:, :1]), dx], axis=1)
 
 
-_run_jit = jax.jit(_run, static_argnames=("n_steps", "record", "unroll"))
+_run_jit = jax.jit(_run, static_argnames=("n_steps", "record", "unroll", "batch"))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Batch:
+    """Which leaves of a ``simulate_batch`` run carry the batch (its leading axis, of length
+    ``size``): one flag per controller leaf and per reference leaf, and whether x0 does."""
+
+    size: int
+    controller: tuple[bool, ...]
+    reference: tuple[bool, ...]
+    x0: bool
+
+    def axes(self, controller: Any, reference: Any) -> tuple[Any, Any]:
+        """The ``vmap`` in_axes of the controller and the reference after ``batch_last``: -1 or
+        None per leaf."""
+        trees = []
+        for tree, flags in ((controller, self.controller), (reference, self.reference)):
+            treedef = jax.tree_util.tree_structure(tree)
+            trees.append(jax.tree_util.tree_unflatten(treedef, [-1 if f else None for f in flags]))
+        return tuple(trees)
+
+    def batch_last(self, controller: Any, reference: Any) -> tuple[Any, Any]:
+        """The controller and the reference with each batched leaf's batch axis moved last, where
+        the state-major loop has it: the law's element-wise operations on gains and on products
+        of the state then batch along the same axis (no transposes inside the loop)."""
+        trees = []
+        for tree, flags in ((controller, self.controller), (reference, self.reference)):
+            leaves, treedef = jax.tree_util.tree_flatten(tree)
+            moved = [jnp.moveaxis(leaf, 0, -1) if f else leaf for leaf, f in zip(leaves, flags)]
+            trees.append(jax.tree_util.tree_unflatten(treedef, moved))
+        return tuple(trees)
+
+
+def _batched_recorder(plant, controller, reference, x0, u_limit, dt, noise, n_steps, record, batch):
+    """The recorder's init / update / emit / finish on a state-major batch: each vmapped over the
+    trajectories with that trajectory's controller, reference and x0 (carries batch-first)."""
+    c_axes, r_axes = batch.axes(controller, reference)
+    x0_axis = 0 if batch.x0 else None
+    dtype = x0.dtype
+
+    def with_loop(method):
+        def one(c, r, z0, *args):
+            loop = _Loop(plant.C, r, dt, n_steps, z0, u_limit, _command(c, r, dt, noise, dtype))
+            return method(loop, *args)
+
+        return one
+
+    def init():
+        return jax.vmap(with_loop(record.init), in_axes=(c_axes, r_axes, x0_axis), axis_size=batch.size)(
+            controller, reference, x0
+        )
+
+    def update(rc, i, x, x_new, u):
+        one = with_loop(lambda loop, rc, x, x_new, u: record.update(loop, rc, i, x, x_new, u))
+        return jax.vmap(one, in_axes=(c_axes, r_axes, x0_axis, 0, 1, 1, 1))(controller, reference, x0, rc, x, x_new, u)
+
+    def emit(rc, x):
+        return jax.vmap(with_loop(record.emit), in_axes=(c_axes, r_axes, x0_axis, 0, 1))(
+            controller, reference, x0, rc, x
+        )
+
+    def finish(rc, x, emitted):
+        # emitted: (n_emitted, B, ...) from emit's batch-first output
+        return jax.vmap(
+            with_loop(record.finish), in_axes=(c_axes, r_axes, x0_axis, 0, 1, None if emitted is None else 1)
+        )(controller, reference, x0, rc, x, emitted)
+
+    return init, update, emit, finish
 
 
 def _zero_reference(plant: Model, dtype: Any) -> Setpoint:
@@ -443,6 +536,138 @@ def simulate(
     return _run_jit(*args, None, n_steps=n_steps, record=record, unroll=int(unroll))
 
 
+def _leaf_flags(name: str, tree: Any, axes: Any) -> tuple[bool, ...]:
+    """One flag per leaf of ``tree``: whether ``axes`` (0 / None, a pytree prefix of ``tree``) batches it."""
+    if axes is None or axes == 0:
+        return tuple(axes == 0 for _ in jax.tree_util.tree_leaves(tree))
+    try:
+        full = jax.tree_util.tree_map(
+            lambda a, sub: jax.tree_util.tree_map(lambda _: a, sub), axes, tree, is_leaf=lambda a: a is None
+        )
+    except (ValueError, TypeError) as err:
+        raise ValueError(
+            f"{name}: the axes must be 0, None or a pytree prefix of the {name} with 0/None leaves ({err})"
+        ) from None
+    flags = jax.tree_util.tree_leaves(full, is_leaf=lambda a: a is None)
+    if any(f not in (0, None) for f in flags):
+        raise ValueError(f"{name}: every batch axis must be 0 (the leading axis) or None (shared), got {axes!r}")
+    return tuple(f == 0 for f in flags)
+
+
+def _batch_size(name: str, tree: Any, flags: tuple[bool, ...], sizes: dict[str, int]) -> None:
+    for leaf, batched in zip(jax.tree_util.tree_leaves(tree), flags):
+        if batched:
+            if jnp.ndim(leaf) < 1:
+                raise ValueError(f"{name}: a batched leaf needs a leading batch axis, got a scalar")
+            sizes.setdefault(f"{name} (leaf of shape {jnp.shape(leaf)})", int(jnp.shape(leaf)[0]))
+
+
+def _element(tree: Any, flags: tuple[bool, ...], j: int) -> Any:
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return jax.tree_util.tree_unflatten(treedef, [leaf[j] if f else leaf for leaf, f in zip(leaves, flags)])
+
+
+def _stacked(tree: Any, flags: tuple[bool, ...], size: int) -> Any:
+    """Every leaf with the leading batch axis (shared leaves broadcast): what ``batch=True`` of
+    the step-size helpers takes."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return jax.tree_util.tree_unflatten(
+        treedef, [leaf if f else jnp.broadcast_to(leaf, (size, *jnp.shape(leaf))) for leaf, f in zip(leaves, flags)]
+    )
+
+
+def simulate_batch(
+    plant: Model,
+    controllers: Any,
+    reference: Any,
+    *,
+    t_final: float,
+    dt: float,
+    axes: Any = 0,
+    reference_axes: Any = None,
+    x0: Any = None,
+    u_limit: Any = None,
+    disturbance: Any = None,
+    noise: SensorNoise | None = None,
+    record: Recorder | None = None,
+    save_every: int | None = None,
+    unroll: int = 1,
+) -> Any:
+    """``jax.vmap(simulate)`` over a batch of controllers (and references, initial states) on
+    one plant, integrated state-major: the loop carries the states as one (n_states, B) array.
+
+    Each RK4 stage then makes the plant's products one (n, n) x (n, B) matrix product over
+    contiguous rows and every element-wise operation runs along the batch, where ``vmap`` of
+    ``simulate`` carries (B, n_states) and works on rows of n_states. Same results as
+    ``jax.vmap(simulate, in_axes=...)`` (to round-off), 1.5-1.6x faster on the CPU for a gain
+    sweep (``jaxflex bench``, row 2); works under ``jit``, ``grad`` and sharding of the batch
+    (put the batched leaves on a mesh: the batch axis is the states' last).
+
+    Args:
+        plant: the one plant of every trajectory (vmap ``simulate`` over plants instead).
+        controllers: a controller whose batched leaves carry a leading batch axis of length B.
+        reference: a reference (or a set-point array), shared unless ``reference_axes`` says.
+        axes: which controller leaves are batched, as ``vmap``'s ``in_axes`` for the
+            controllers: 0 (every leaf), or a pytree prefix of the controller with 0 (batched)
+            or None (shared) leaves, e.g. ``ctrl.replace(gains=SMCGains(0, 0, 0), feedback=None,
+            G=None)`` for a gain sweep over one decoupling.
+        reference_axes: the same for the reference (default None: shared).
+        x0: initial state, shape (n_states,) shared or (B, n_states) per trajectory.
+        t_final, dt, u_limit, disturbance, noise, record, save_every, unroll: as ``simulate``
+            (shared by every trajectory).
+
+    Returns:
+        What ``jax.vmap(simulate)`` returns: ``record``'s result with a leading batch axis.
+    """
+    n_steps, record = _recorder(t_final, dt, record, save_every, unroll)
+    c_flags = _leaf_flags("controllers", controllers, axes)
+    if not callable(controllers):
+        raise TypeError(f"controllers must be a jaxflex.Controller, got {type(controllers).__name__}")
+    dtype = jnp.result_type(plant.A) if isinstance(plant, Model) else None
+    reference = as_reference(reference, dtype)
+    r_flags = _leaf_flags("reference", reference, reference_axes)
+    sizes: dict[str, int] = {}
+    _batch_size("controllers", controllers, c_flags, sizes)
+    _batch_size("reference", reference, r_flags, sizes)
+    x0_batched = x0 is not None and jnp.ndim(x0) == 2
+    if x0_batched:
+        sizes.setdefault(f"x0 (shape {jnp.shape(x0)})", int(jnp.shape(x0)[0]))
+    if not sizes:
+        raise ValueError("simulate_batch: nothing is batched (axes, reference_axes and x0 leave every leaf shared)")
+    if len(set(sizes.values())) > 1:
+        listed = ", ".join(f"{k}: {v}" for k, v in sizes.items())
+        raise ValueError(f"simulate_batch: the batched leaves disagree on the batch size B ({listed})")
+    size = next(iter(sizes.values()))
+    if size < 1:
+        raise ValueError("simulate_batch: the batch is empty (B = 0)")
+    first = _element(controllers, c_flags, 0)
+    x0_one = None if x0 is None else (jnp.asarray(x0)[0] if x0_batched else x0)
+    # One trajectory's checks (types, shapes, the plant), the step size then for the whole batch.
+    args = _prepare(plant, first, _element(reference, r_flags, 0), dt, x0_one, u_limit, disturbance, noise, step=False)
+    if is_concrete(plant, controllers, u_limit):
+        check_step_size(plant, _stacked(controllers, c_flags, size), float(dt), u_limit, batch=True)
+    if x0_batched:
+        x0 = jnp.asarray(x0, dtype=args[3].dtype)
+        check_shape("x0", x0, (size, plant.n_states))
+        if is_concrete(x0) and not np.all(np.isfinite(np.asarray(x0))):
+            raise ValueError("x0 must be finite")
+    else:
+        x0 = args[3]
+    batch = _Batch(size, c_flags, r_flags, x0_batched)
+    return _run_jit(
+        plant,
+        controllers,
+        reference,
+        x0,
+        *args[4:],
+        None,
+        n_steps=n_steps,
+        record=record,
+        unroll=int(unroll),
+        batch=batch,
+    )
+
+
 def _recorder(t_final: Any, dt: Any, record: Any, save_every: Any, unroll: Any) -> tuple[int, Recorder]:
     n_steps = _steps(t_final, dt)
     if record is not None and save_every is not None:
@@ -459,7 +684,7 @@ def _recorder(t_final: Any, dt: Any, record: Any, save_every: Any, unroll: Any) 
     return n_steps, record
 
 
-def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise) -> tuple:
+def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise, step: bool = True) -> tuple:
     """``simulate``'s checks of its inputs; the positional arguments of the loop (``_run``)."""
     if not isinstance(plant, Model):
         raise TypeError(f"plant must be a jaxflex.Model (build_model), got {type(plant).__name__}")
@@ -492,7 +717,8 @@ def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise) 
             raise ValueError(f"u_limit must be > 0 per input [V] (+inf: no limit), got {fmt(lim)}")
     if is_concrete(plant, controller, u_limit_given):
         check_model_finite(plant, "the plant")
-        check_step_size(plant, controller, float(dt), u_limit_given)
+        if step:
+            check_step_size(plant, controller, float(dt), u_limit_given)
 
     return plant, controller, reference, x0, u_limit, jnp.asarray(dt, dtype=dtype), b_w, noise
 

@@ -276,6 +276,12 @@ def test_compare_matches_entries_by_row_batch_and_name():
     sizes = {"batch_sizes": (2, 4)}  # a run's tuple reads back from its bench.json as a list
     assert bench.compare_results({**old, "sizes": {"batch_sizes": [2, 4]}}, {**new, "sizes": sizes})["sizes_match"]
     assert "different sizes" in bench.format_comparison(bench.compare_results(old, {**new, "sizes": {}}))
+    # A later run records settings an earlier one did not have: only the shared ones are compared.
+    later = {**new, "sizes": {"label": "quick", "grad_pair_t_final": 0.5}}
+    assert bench.compare_results(old, later)["sizes_match"]
+    assert not bench.compare_results(old, {**later, "sizes": {"label": "full", "grad_pair_t_final": 0.5}})[
+        "sizes_match"
+    ]
 
 
 def test_state_disagreement_is_relative_to_each_state_scale():
@@ -311,8 +317,12 @@ def test_vmap_over_controllers_equals_one_at_a_time(loop):
         [np.asarray(single(bench.batch_controllers(loop, lam[i], k[i], eps[i]), loop.reference)) for i in range(3)]
     )
     scale = np.max(np.abs(x_one), axis=0)
-    assert bench.state_disagreement(x_batch, x_one, scale) <= 1e-12
+    # Round-off only: a batch's matrix products sum in another order than one trajectory's mat-vecs
+    # (1.3e-12 on an AMD EPYC host, below 1e-12 on an Intel Xeon), amplified by the switching layer.
+    assert bench.state_disagreement(x_batch, x_one, scale) <= 1e-10
     assert bench.state_disagreement(x_one[0], x_one[1], scale) > 1e-3  # different gains, different states
+    x_state_major = np.asarray(bench.jaxflex_simulate_batch(loop)(ctrls, loop.reference))
+    assert bench.state_disagreement(x_state_major, x_one, scale) <= 1e-10
 
 
 def test_solve_ivp_agrees_with_rk4(loop):

@@ -1,0 +1,152 @@
+"""``simulate_batch``: the state-major batch of one plant equals ``vmap`` of ``simulate``."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflex as jf
+
+L = 1.1
+KW = dict(t_final=0.2, dt=1e-4)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = jf.build_model(jf.LinkParams.paper())
+    ctrl = jf.DecoupledSMC.build(model, jf.SMCGains.paper())
+    lam = jnp.array([[10.0, 10.0, 10.0], [5.0, 20.0, 8.0], [15.0, 7.0, 12.0], [8.0, 12.0, 9.0]])
+    k = jnp.array([[10.0, 0.1, 0.01], [4.0, 0.2, 0.02], [12.0, 0.05, 0.005], [6.0, 0.1, 0.02]])
+    ctrls = ctrl.replace(gains=jf.SMCGains(lam, k, k / 1000))
+    axes = ctrl.replace(gains=jf.SMCGains(0, 0, 0), feedback=None, G=None)
+    return model, ctrls, axes
+
+
+def _close(a, b, rtol=1e-10):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape
+        finite = np.isfinite(y)
+        assert np.array_equal(finite, np.isfinite(x))
+        scale = np.abs(y[finite]).max() if finite.any() else 1.0
+        np.testing.assert_allclose(x[finite], y[finite], rtol=rtol, atol=rtol * scale)
+
+
+def _vmapped(model, ctrls, axes, reference, ref_axes=None, x0=None, **kw):
+    x0_axis = None if x0 is None or jnp.ndim(x0) == 1 else 0
+    return jax.vmap(lambda c, r, z: jf.simulate(model, c, r, x0=z, **kw), in_axes=(axes, ref_axes, x0_axis))(
+        ctrls, reference, x0
+    )
+
+
+def test_equals_vmap_of_simulate_for_trajectories_and_metrics(setup):
+    model, ctrls, axes = setup
+    y_ref = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
+    for record in (jf.Store(1), jf.Store(500), jf.RunningMetrics()):
+        a = jf.simulate_batch(model, ctrls, y_ref, axes=axes, record=record, u_limit=[10.0, 200.0, 200.0], **KW)
+        b = _vmapped(model, ctrls, axes, y_ref, record=record, u_limit=[10.0, 200.0, 200.0], **KW)
+        assert type(a) is type(b)
+        _close(a, b)
+    traj = jf.simulate_batch(model, ctrls, y_ref, axes=axes, save_every=500, **KW)
+    assert traj.x.shape == (4, 5, 6) and traj.u.shape == (4, 5, 3)
+    # The batch really differs: four gain sets, four responses.
+    assert float(jnp.min(jnp.abs(traj.x[1:, -1, 0] - traj.x[0, -1, 0]))) > 1e-6
+
+
+def test_batched_reference_initial_state_and_disturbance(setup):
+    model, ctrls, axes = setup
+    stop = jnp.array([[0.8, 0.0, 0.0], [0.5, 0.0, 0.0], [-0.3, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    slews = jf.QuinticSlew(
+        jnp.zeros((4, 3)), stop, jnp.array([0.1, 0.15, 0.12, 0.2]), jnp.array([0.0, 0.01, 0.02, 0.0])
+    )
+    x0 = jnp.zeros((4, 6)).at[:, 1].set(jnp.array([1e-4, -2e-4, 0.0, 5e-5]))
+    kw = dict(disturbance=jnp.array([0.01, 0.0, 0.0]), save_every=100, **KW)
+    a = jf.simulate_batch(model, ctrls, slews, axes=axes, reference_axes=0, x0=x0, **kw)
+    b = _vmapped(model, ctrls, axes, slews, 0, x0, **kw)
+    _close(a, b)
+    # A shared controller with batched references alone is a batch too.
+    one = jax.tree_util.tree_map(lambda g: g[1], ctrls.gains)
+    a = jf.simulate_batch(model, ctrls.replace(gains=one), slews, axes=None, reference_axes=0, **kw)
+    b = jax.vmap(lambda r: jf.simulate(model, ctrls.replace(gains=one), r, **kw))(slews)
+    _close(a, b)
+
+
+def test_jit_grad_and_a_controller_written_outside_the_library(setup):
+    model, ctrls, axes = setup
+    y_ref = jnp.array([L * np.pi / 4, 0.0, 0.0])
+
+    def final(fn, lam):
+        c = ctrls.replace(gains=jf.SMCGains(lam, ctrls.gains.k, ctrls.gains.eps))
+        return jnp.sum(fn(c)[:, :1] ** 2)
+
+    batch = lambda c: jf.simulate_batch(model, c, y_ref, axes=axes, save_every=2000, **KW).x[:, -1]  # noqa: E731
+    vmapped = lambda c: _vmapped(model, c, axes, y_ref, save_every=2000, **KW).x[:, -1]  # noqa: E731
+    g1 = jax.jit(jax.grad(lambda lam: final(batch, lam)))(ctrls.gains.lam)
+    g2 = jax.grad(lambda lam: final(vmapped, lam))(ctrls.gains.lam)
+    assert float(jnp.max(jnp.abs(g1))) > 0
+    _close(g1, g2, rtol=1e-8)
+
+    from test_custom_controller import HubPD  # a law the library does not know
+
+    pd = HubPD.build(model)
+    pds = dataclasses.replace(pd, kp=jnp.array([5.0, 9.0, 14.0]), kd=jnp.array([3.0, 4.0, 5.0]))
+    pd_axes = dataclasses.replace(pd, kp=0, kd=0, c1=None, c1a=None)
+    a = jf.simulate_batch(model, pds, y_ref, axes=pd_axes, save_every=500, **KW)
+    b = jax.vmap(lambda c: jf.simulate(model, c, y_ref, save_every=500, **KW), in_axes=(pd_axes,))(pds)
+    _close(a, b)
+
+
+SHARDED = """
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import jaxflex as jf
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+assert len(jax.devices()) == 2, jax.devices()
+model = jf.build_model(jf.LinkParams.paper())
+ctrl = jf.DecoupledSMC.build(model, jf.SMCGains.paper())
+lam = jnp.array([[10.0, 10.0, 10.0], [5.0, 20.0, 8.0], [15.0, 7.0, 12.0], [8.0, 12.0, 9.0]])
+ctrls = ctrl.replace(gains=jf.SMCGains(lam, 10.0 * lam / lam[:1], lam / lam[:1] / 100.0))
+axes = ctrl.replace(gains=jf.SMCGains(0, 0, 0), feedback=None, G=None)
+sharding = NamedSharding(Mesh(np.array(jax.devices()), ("b",)), PartitionSpec("b"))
+sharded = ctrls.replace(gains=jax.tree_util.tree_map(lambda g: jax.device_put(g, sharding), ctrls.gains))
+y_ref = jnp.array([1.1 * np.pi / 4, 0.0, 0.0])
+run = jax.jit(lambda c: jf.simulate_batch(model, c, y_ref, axes=axes, t_final=0.2, dt=1e-4, save_every=2000).x)
+a, b = np.asarray(run(sharded)), np.asarray(run(ctrls))
+assert len(run(sharded).sharding.device_set) == 2
+np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+print("ok", np.abs(a - b).max())
+"""
+
+
+def test_sharded_batch_equals_one_device():
+    """Two forced CPU devices (a subprocess: the device count is fixed when JAX starts)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.startswith("ok")
+
+
+def test_errors_name_the_batch(setup):
+    model, ctrls, axes = setup
+    y_ref = jnp.zeros(3)
+    with pytest.raises(ValueError, match="nothing is batched"):
+        jf.simulate_batch(model, ctrls, y_ref, axes=None, **KW)
+    with pytest.raises(ValueError, match="disagree on the batch size"):
+        jf.simulate_batch(model, ctrls, y_ref, axes=axes, x0=jnp.zeros((3, 6)), **KW)
+    with pytest.raises(ValueError, match=r"must be 0 .* or None"):
+        jf.simulate_batch(
+            model, ctrls, y_ref, axes=ctrls.replace(gains=jf.SMCGains(1, 1, 1), feedback=None, G=None), **KW
+        )
+    with pytest.raises(ValueError, match="pytree prefix"):
+        jf.simulate_batch(model, ctrls, y_ref, axes=(0, None), **KW)
+    fast = ctrls.replace(gains=jf.SMCGains(ctrls.gains.lam, ctrls.gains.k, ctrls.gains.eps.at[2, 0].set(1e-5)))
+    with pytest.raises(ValueError, match="beyond RK4's stability limit"):
+        jf.simulate_batch(model, fast, y_ref, axes=axes, **KW)
+    with pytest.raises(ValueError, match="multiple of dt"):
+        jf.simulate_batch(model, ctrls, y_ref, axes=axes, t_final=0.2, dt=3e-4)
