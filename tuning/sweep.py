@@ -1,9 +1,11 @@
-"""Batched evaluation of many controllers in one ``vmap``: grids over two leaves, or any batch.
+"""Batched evaluation of many controllers in one call: grids over two leaves, or any batch.
 
 ``sweep`` simulates a grid of two controller leaves (every other leaf at its base value)
-or any batch of controllers, in fixed-size chunks of one jitted, vmapped
-``tuning.cost.evaluate`` (so a sweep compiles once whatever its size), and returns the
-cost, the metrics (``jf.Metrics``) and the feasibility of every point.
+or any batch of controllers, in fixed-size chunks of one jitted call: ``jf.simulate_batch``
+of the chunk on the nominal plant (state-major), then ``tuning.cost.evaluate_trajectory``
+vmapped over the responses, what ``tuning.cost.evaluate`` computes for each (so a sweep
+compiles once whatever its size), and returns the cost, the metrics (``jf.Metrics``) and
+the feasibility of every point.
 
 Leaf names are ``<field>_<channel>`` for the entries of a per-channel leaf and ``<field>``
 for a scalar one, with the field's name alone (its last path component, or the dotted path
@@ -25,7 +27,7 @@ import numpy as np
 
 import jaxflex as jf
 
-from .cost import evaluate
+from .cost import evaluate_trajectory
 from .problem import CHANNELS, TuningProblem
 from .space import as_controller, get_path, set_path, smc_gains
 
@@ -229,7 +231,17 @@ def evaluate_batch(problem: TuningProblem, controllers: Any, *, chunk: int = 32)
 
     @jax.jit
     def run(c):
-        ev = jax.vmap(lambda ci: evaluate(problem, ci), in_axes=(axes,))(c)
+        # One plant: the batch runs state-major (jf.simulate_batch), each response then evaluated.
+        trajs = jf.simulate_batch(
+            problem.model,
+            c,
+            problem.reference,
+            axes=axes,
+            t_final=float(problem.t_final),
+            dt=float(problem.dt),
+            u_limit=problem.limits if problem.saturate else None,
+        )
+        ev = jax.vmap(lambda tr: evaluate_trajectory(problem, tr))(trajs)
         return ev.cost, ev.metrics, ev.feasible
 
     costs, metrics, feasible = [], [], []
