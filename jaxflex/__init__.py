@@ -5,14 +5,15 @@ model (``build_model``) -> state-feedback decoupling (``decouple``) -> controlle
 (``jaxflex.controllers``: ``DecoupledSMC``, ``JointLinearisedSMC``, ``CollocatedSMC``,
 ``PartialSMC``, ``LQR``, or your own ``Controller``) -> reference (``jaxflex.references``:
 ``Setpoint``, ``QuinticSlew``, ``ShapedSlew``, or your own ``Reference``) -> RK4 closed loop
-(``simulate``) -> ``Trajectory`` or ``Metrics``.
+(``simulate``; a batch of controllers on one plant: ``simulate_batch``) -> ``Trajectory`` or
+``Metrics``.
 
 Float64 is enabled on import (``jax_enable_x64``), because the decoupling gains span
 about 15 orders of magnitude (README, Model notes 13). Set ``JAXFLEX_ENABLE_X64=0``
 before the import to leave JAX's precision setting alone.
 
 The import also raises XLA:CPU's small-loop threshold in ``XLA_FLAGS`` so that one trajectory's
-RK4 loop compiles as one function (``jaxflex._xla``; README, Performance): import jaxflex before
+RK4 loop compiles as one function (``jaxflex._xla``; README, "Speed on the CPU"): import jaxflex before
 computing anything with JAX, or set ``JAXFLEX_KEEP_XLA_FLAGS=1`` to leave ``XLA_FLAGS`` alone.
 """
 
