@@ -1,4 +1,4 @@
-"""The one XLA:CPU option jaxflex sets: compile a small loop as one kernel (README, Performance).
+"""The one XLA:CPU option jaxflex sets: compile a small loop as one kernel (README, "Speed on the CPU").
 
 XLA:CPU runs a ``while`` loop (what ``jax.lax.scan`` becomes) either as one compiled function or,
 once its body is estimated to move more than ``xla_cpu_small_while_loop_byte_threshold`` bytes per

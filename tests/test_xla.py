@@ -1,4 +1,4 @@
-"""The XLA:CPU small-loop option set on ``import jaxflex`` (README, Performance)."""
+"""The XLA:CPU small-loop option set on ``import jaxflex`` (README, "Speed on the CPU")."""
 
 from __future__ import annotations
 
