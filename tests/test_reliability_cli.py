@@ -66,6 +66,15 @@ def test_the_model_is_right_with_x64_off():
 # --- interrupts: exit 130, checkpoint kept ------------------------------------------------------
 
 
+# `python -m jaxflex.cli` with Python's own SIGINT handler (KeyboardInterrupt) installed first: a suite
+# started in the background of a non-interactive shell passes SIGINT on ignored, and Python then installs
+# none. (A preexec_fn would run Python in a forked child of this multithreaded, JAX-loaded process.)
+CLI_WITH_SIGINT = (
+    "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "runpy.run_module('jaxflex.cli', run_name='__main__', alter_sys=True)"
+)
+
+
 def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint(tmp_path):
     # Before: "interrupted", then a segfault (exit 139) in most tries: the interpreter tore
     # itself down under XLA's still-running compilation thread.
@@ -76,11 +85,9 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
     delays = (10.0, 14.0)  # after the header line: in the first step's compilation or the steps after it
     procs = []
     for i, _ in enumerate(delays):
-        argv = [sys.executable, "-m", "jaxflex.cli", "tune", "--config", cfg, "--out", tmp_path / f"run{i}", "--quiet"]
-        # SIGINT back to its default in the child: a suite started in the background of a
-        # non-interactive shell inherits SIGINT ignored, and Python then installs no handler.
-        procs.append(subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
-                                      preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)))  # fmt: skip
+        out = tmp_path / f"run{i}"
+        argv = [sys.executable, "-c", CLI_WITH_SIGINT, "tune", "--config", cfg, "--out", out, "--quiet"]
+        procs.append(subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()))
     started = []
     for p in procs:
         assert p.stdout.readline().startswith("jaxflex tune:")  # printed just before tuning starts
