@@ -158,10 +158,14 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
         )(controller, reference, x)
         lim, w = u_limit[:, None], None if b_w is None else b_w[:, None]
 
+    # [A B] [x; u] as one product: one dot per stage instead of two (a loop of one trajectory
+    # ~1.3x faster on the CPU, README "Speed on the CPU"); under vmap, or state-major, it is one
+    # (n, n + m) x (n + m, B) matrix product.
+    AB = jnp.concatenate([A_p, B_p], axis=1)
+
     def rhs(t, x, nz, stage):
         u = law(t, x if nz is None else x + (nz if batch is None else nz[:, None]))
-        # Plain dots: under vmap, or state-major, each is one (n, k) x (k, B) matrix product per stage.
-        xdot = A_p @ x + B_p @ jnp.clip(u, -lim, lim)
+        xdot = AB @ jnp.concatenate([x, jnp.clip(u, -lim, lim)], axis=0)
         return (xdot if w is None else xdot + w), u
 
     table = None
