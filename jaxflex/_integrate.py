@@ -213,6 +213,12 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
         k4, _ = rhs(t + dt, x + dt * k3, nz, stage(2))
         return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), u
 
+    if tangents is None:
+        # Under reverse mode, keep only the stages' matrix products and recompute the rest in the
+        # reverse pass: fewer residuals written per step (the tuning cost's gradient ~10% faster
+        # on the CPU, README "Speed on the CPU"); a forward run is unchanged.
+        rk4 = jax.checkpoint(rk4, policy=jax.checkpoint_policies.dots_saveable, prevent_cse=False)
+
     if batch is None:
         loop = _Loop(plant.C, reference, dt, n_steps, x0, u_limit, _command(controller, reference, dt, noise, dtype))
         init, update, emit, finish = (

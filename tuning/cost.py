@@ -105,14 +105,33 @@ def voltage_penalty(u: jax.Array, u_limit: jax.Array, margin: float = 0.0) -> ja
     return jnp.sum(excess**2, axis=-1)
 
 
+def _unit(width: Any) -> bool:
+    """Whether ``width`` is a concrete 1 (the default): then the soft indicators σ(ln a) are
+    evaluated as 1 / (1 + 1/a), equal to round-off and ~3x cheaper than a logarithm and an
+    exponential per sample (README, "Speed on the CPU")."""
+    return isinstance(width, (int, float)) and float(width) == 1.0
+
+
+def _reverse_cummax(v: jax.Array) -> jax.Array:
+    """``lax.cummax(v, axis=0, reverse=True)`` as a sequential scan from the end: on the CPU one
+    pass over the samples is ~5x cheaper than the log-depth tree ``lax.cummax`` compiles to; the
+    values are the same (a maximum does not round) and so is the derivative, but where two samples
+    tie exactly (each then gets half: ``jnp.maximum``'s rule, met in a different order)."""
+    _, out = jax.lax.scan(lambda m, x: (jnp.maximum(m, x),) * 2, v[-1], v, reverse=True)
+    return out
+
+
 def soft_settle_time(t: jax.Array, e_rel: jax.Array, tol: float = 0.01, width: float = 1.0) -> jax.Array:
     """Smooth settle time [s]: time spent outside the band |e_rel| <= tol, softly counted.
 
     ``e_rel`` is the error relative to the move, shape (n_samples,); ``width`` is the
     softness in e-folds of |e_rel| / tol (the indicator is σ(ln(|e_rel| / tol) / width)).
     """
-    log_ratio = 0.5 * jnp.log(e_rel**2 + (1e-9 * tol) ** 2) - jnp.log(tol)
-    inside = jax.nn.sigmoid(log_ratio / width)
+    if _unit(width):  # σ(ln a) = 1 / (1 + 1/a): the same indicator without a logarithm or an exponential
+        inside = 1.0 / (1.0 + tol / jnp.sqrt(e_rel**2 + (1e-9 * tol) ** 2))
+    else:
+        log_ratio = 0.5 * jnp.log(e_rel**2 + (1e-9 * tol) ** 2) - jnp.log(tol)
+        inside = jax.nn.sigmoid(log_ratio / width)
     dt = t[1] - t[0]
     # Trapezoid weights: each sample covers dt, the end samples half of it.
     return dt * (jnp.sum(inside) - 0.5 * (inside[0] + inside[-1]))
@@ -126,13 +145,18 @@ def soft_slew_time(
     outside ``tip_tol``, softly counted.
 
     The indicator σ(m / width) of the smooth maximum m of the two log-ratios is replaced by
-    its running maximum from the end (``lax.cummax``), so an oscillating tip counts until
+    its running maximum from the end (a cumulative maximum), so an oscillating tip counts until
     its last excursion, not only while it is out.
     """
-    log_e = 0.5 * jnp.log(e_rel**2 + (1e-9 * tol) ** 2) - jnp.log(tol)
-    log_w = 0.5 * jnp.log(tip**2 + (1e-9 * tip_tol) ** 2) - jnp.log(tip_tol)
-    m = width * jnp.logaddexp(log_e / width, log_w / width)
-    outside = jax.lax.cummax(jax.nn.sigmoid(m / width), axis=0, reverse=True)
+    if _unit(width):  # e^m = a_e + a_w, σ(m) = 1 / (1 + 1/e^m): no logarithm or exponential
+        ratio = jnp.sqrt(e_rel**2 + (1e-9 * tol) ** 2) / tol + jnp.sqrt(tip**2 + (1e-9 * tip_tol) ** 2) / tip_tol
+        indicator = 1.0 / (1.0 + 1.0 / ratio)
+    else:
+        log_e = 0.5 * jnp.log(e_rel**2 + (1e-9 * tol) ** 2) - jnp.log(tol)
+        log_w = 0.5 * jnp.log(tip**2 + (1e-9 * tip_tol) ** 2) - jnp.log(tip_tol)
+        m = width * jnp.logaddexp(log_e / width, log_w / width)
+        indicator = jax.nn.sigmoid(m / width)
+    outside = _reverse_cummax(indicator)
     dt = t[1] - t[0]
     return dt * (jnp.sum(outside) - 0.5 * (outside[0] + outside[-1]))
 
