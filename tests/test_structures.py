@@ -356,6 +356,37 @@ def test_soft_slew_time_gradient_matches_central_differences():
     assert grads[tip] > 0.0
 
 
+def test_unit_width_indicators_equal_the_logarithmic_form():
+    # At width 1 (a Python number) the soft indicators are evaluated as 1 / (1 + 1/a); a width
+    # given as an array takes the logarithm-and-exponential form. Values and gradients agree.
+    e_rel = jnp.exp(-5.0 * _T) * jnp.cos(7.0 * _T)
+    tip = 1e-3 * jnp.exp(-2.0 * _T) * jnp.cos(40.0 * _T)
+
+    def both(a, width):
+        e = a * e_rel
+        return soft_slew_time(_T, e, tip, 0.01, 1e-4, width=width) + tuning.soft_settle_time(_T, e, 0.01, width)
+
+    for a in (1.0, 1e-3, 1e3):
+        fast = jax.value_and_grad(both)(a, 1.0)
+        slow = jax.value_and_grad(both)(a, jnp.asarray(1.0))
+        assert float(fast[0]) == pytest.approx(float(slow[0]), rel=1e-13)
+        assert float(fast[1]) == pytest.approx(float(slow[1]), rel=1e-10)
+    # The running maximum from the end is lax.cummax's.
+    v = jnp.asarray(np.random.default_rng(0).random(257))
+    np.testing.assert_array_equal(tuning.cost._reverse_cummax(v), jax.lax.cummax(v, axis=0, reverse=True))
+
+
+def test_a_slew_of_fixed_duration_tunes_under_jit(problem):
+    # Without log_T in the space the reference stays concrete inside the jitted step: the cost
+    # reads its fixed joint move then, instead of tracing it.
+    space = structure_space(problem, tune_duration=False)
+    for gradient in ("forward", "reverse"):
+        result = tuning.tune(problem, space, iterations=2, progress=False, gradient=gradient)
+        assert result.n_simulations == 2 and result.n_rejected == 0
+        assert float(result.reference.duration) == float(problem.reference.duration)
+        assert result.history[1]["cost"] < result.history[0]["cost"]
+
+
 # ---------------------------------------------------------------------------------------
 # Gradients of the tuning cost with respect to the new parameters.
 

@@ -176,7 +176,8 @@ def fixed_slew(problem: TuningProblem, reference: Any = None) -> float | None:
     ref = jf.as_reference(problem.reference if reference is None else reference)
     if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(ref)):
         return None
-    r = ref(jnp.asarray(problem.t_final, dtype=jnp.result_type(problem.model.A)))[0]
+    with jax.ensure_compile_time_eval():  # concrete leaves under a jit: evaluate now, not in the trace
+        r = ref(jnp.asarray(problem.t_final, dtype=jnp.result_type(problem.model.A)))[0]
     return float(np.asarray(r)[0])  # from rest at zero: y_1(0) = 0
 
 
