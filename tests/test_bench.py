@@ -113,7 +113,7 @@ def test_jaxflex_rows_agree_without_baselines(simulation_rows):
 def test_gradient_row_matches_finite_differences(gradient_row):
     grad = gradient_row["rows"]["gradient"]
     jobs = {"default": grad, "paper": grad["paper_job"]}
-    assert jobs["default"]["tuner_gradient"] == "forward" and jobs["paper"]["tuner_gradient"] == "reverse"
+    assert jobs["default"]["tuner_gradient"] == "reverse" and jobs["paper"]["tuner_gradient"] == "reverse"
     assert jobs["default"]["n_params"] == 4 and jobs["paper"]["n_params"] == 6
     assert jobs["default"]["n_steps"] == round(TINY.grad_slew_t_final / jobs["default"]["dt"])
     assert jobs["paper"]["n_steps"] == round(TINY.grad_t_final / jobs["paper"]["dt"])

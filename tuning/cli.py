@@ -549,7 +549,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--gradient",
         choices=("auto", "forward", "reverse"),
-        help="override tuner.gradient: auto (default: forward sensitivities for <= 4 parameters on one plant), "
+        help="override tuner.gradient: auto (default: forward sensitivities for <= 2 parameters on one plant), "
         "forward or reverse; the same gradient to round-off",
     )
     p.add_argument("--tune-eps", action="store_true", help="also tune each channel's switching rate k/eps")

@@ -31,9 +31,10 @@ from .problem import TuningProblem
 from .space import Space
 
 GRADIENTS = ("auto", "forward", "reverse")
-FORWARD_MAX_PARAMS = 4
-"""``"auto"`` takes forward mode up to this many parameters (the default slew job tunes 4;
-the paper's job tunes 6, where reverse mode is cheaper on the CPU)."""
+FORWARD_MAX_PARAMS = 2
+"""``"auto"`` takes forward mode up to this many parameters: measured on the CPU (README, "The
+gradient"), forward and reverse mode cost the same at 2 parameters and reverse mode is cheaper
+from 3 on (the default slew job tunes 4, the paper's job 6)."""
 
 
 def check_gradient(gradient: str) -> None:
