@@ -159,8 +159,8 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
         lim, w = u_limit[:, None], None if b_w is None else b_w[:, None]
 
     # [A B] [x; u] as one product: one dot per stage instead of two (a loop of one trajectory
-    # ~1.3x faster on the CPU, README "Speed on the CPU"); under vmap, or state-major, it is one
-    # (n, n + m) x (n + m, B) matrix product.
+    # 1.5-2x faster on the CPU, README "Speed on the CPU"); in batched loops (vmap, state-major)
+    # XLA splits it back into two matrix products.
     AB = jnp.concatenate([A_p, B_p], axis=1)
 
     def rhs(t, x, nz, stage):

@@ -150,7 +150,9 @@ def test_forward_gradient_equals_reverse(job, request):
 
 
 def test_auto_mode_and_refusals(slew_job, paper_job):
-    assert Stepper(*slew_job).gradient == "forward"  # 4 parameters
+    assert Stepper(*slew_job).gradient == "reverse"  # 4 parameters
+    two = tuning.gain_space(slew_job[0], free_k=False, tune_eps=True)  # lambda and k/eps
+    assert len(two.names()) == FORWARD_MAX_PARAMS == 2 and Stepper(slew_job[0], two).gradient == "forward"
     assert Stepper(*paper_job).gradient == "reverse"  # 6 parameters
     assert resolve_gradient("auto", FORWARD_MAX_PARAMS, robust=False, custom_cost=False) == "forward"
     assert resolve_gradient("auto", FORWARD_MAX_PARAMS + 1, robust=False, custom_cost=False) == "reverse"

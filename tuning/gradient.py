@@ -2,9 +2,9 @@
 
 ``value_and_grad`` of the tuning cost has two ways through a run of n steps:
 
-* **reverse** (``jax.value_and_grad``): one forward pass that stores every stage's
-  residuals, then a reverse pass. Its cost does not grow with the number of parameters p,
-  but each step of the forward pass writes dozens of small residual arrays.
+* **reverse** (``jax.value_and_grad``): one forward pass that stores every stage's matrix
+  products (the loop's checkpoint policy; the rest is recomputed), then a reverse pass. Its
+  cost does not grow with the number of parameters p.
 * **forward** (``forward_value_and_grad``): ``jf.simulate_jvp`` carries the p state
   sensitivities dx/dθ_j through the same RK4 stages as the state (no residuals, no
   reverse pass through the loop), then one reverse pass over the stored samples gives
