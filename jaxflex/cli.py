@@ -19,6 +19,9 @@ import numpy as np
 
 # The core's own subcommands, listed first by --help.
 SUBCOMMAND_MODULES = ["jaxflex.cli", "jaxflex.reproduce"]
+# Commands run as the program keep compiled programs on disk (jaxflex._compile_cache), except
+# these: their compile times and memory are what they measure.
+UNCACHED_COMMANDS = ("bench", "robust-memory")
 # Entry point group through which other packages register theirs.
 ENTRY_POINT_GROUP = "jaxflex.commands"
 
@@ -173,6 +176,10 @@ def main(argv: list[str] | None = None) -> int:
             from jaxflex.io import check_output_dir
 
             check_output_dir(out)
+        if argv is None and args.command not in UNCACHED_COMMANDS:
+            from jaxflex import _compile_cache
+
+            _compile_cache.enable()  # compiled programs on disk for the next run (README, "Speed on the CPU")
         return int(args.func(args) or 0)
     except ValueError as exc:  # bad input: one clear line, no traceback
         print(f"jaxflex {args.command}: error: {exc}", file=sys.stderr)

@@ -3,6 +3,9 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The commands the suite runs as programs keep no compiled programs on disk (tests/test_cli_model.py
+# tests the cache with a folder of its own).
+os.environ["JAXFLEX_CACHE_DIR"] = ""
 
 import jax
 

@@ -1,6 +1,8 @@
 """`jaxflex model`: the default preset's frequencies, matrices and decoupling gains."""
 
 import json
+import os
+import pathlib
 import subprocess
 import sys
 
@@ -8,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxflex as jf
-from jaxflex import cli
+from jaxflex import _compile_cache, cli
 from tuning.argtypes import non_negative_int, positive_int
 
 
@@ -79,3 +81,36 @@ def test_written_files_get_the_umask_mode_not_0600(tmp_path):
         assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o600
     finally:
         os.umask(old)
+
+
+def _model_json(env_changes):
+    env = {k: v for k, v in os.environ.items() if k not in ("JAXFLEX_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR")}
+    env.update(env_changes)
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxflex.cli", "model", "--json"], capture_output=True, text=True, env=env
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_commands_keep_compiled_programs_in_the_cache_folder(tmp_path):
+    # The default folder is under XDG_CACHE_HOME; a second run loads the model build's program
+    # from it and prints the same numbers; JAXFLEX_CACHE_DIR="" keeps the cache off.
+    xdg = tmp_path / "xdg"
+    first = _model_json({"XDG_CACHE_HOME": str(xdg)})
+    folder = xdg / "jaxflex" / "xla"
+    entries = sorted(p.name for p in folder.iterdir())
+    assert entries, "no compiled program was written"
+    assert _model_json({"XDG_CACHE_HOME": str(xdg)}) == first
+    assert sorted(p.name for p in folder.iterdir()) == entries  # the same programs, the same keys
+    off = tmp_path / "off"
+    assert _model_json({"XDG_CACHE_HOME": str(off), "JAXFLEX_CACHE_DIR": ""}) == first
+    assert not off.exists()
+    # The folder resolution itself; a folder JAX was given wins, one that cannot be made is skipped.
+    assert _compile_cache.cache_dir({"JAXFLEX_CACHE_DIR": str(tmp_path / "c")}) == tmp_path / "c"
+    assert _compile_cache.cache_dir({"JAXFLEX_CACHE_DIR": " "}) is None
+    assert _compile_cache.cache_dir({"XDG_CACHE_HOME": "/x"}) == pathlib.Path("/x/jaxflex/xla")
+    assert _compile_cache.enable({"JAX_COMPILATION_CACHE_DIR": "/given"}) == "/given"
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert _compile_cache.enable({"JAXFLEX_CACHE_DIR": str(blocker / "xla")}) is None

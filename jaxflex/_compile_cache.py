@@ -1,0 +1,71 @@
+"""The ``jaxflex`` commands keep XLA's compiled programs on disk (README, "Speed on the CPU").
+
+Most of a ``jaxflex tune`` run is compilation (the jitted tuner step, the model build, the
+summary's simulations): ~5-6 s of its ~16-20 s on the 2-core benchmark machine. JAX can keep
+compiled programs in a persistent cache and load them in a later process instead of compiling
+again; a second ``jaxflex tune`` of the same job then starts that much sooner, with the same
+results to the bit. JAX leaves the cache off by default; the ``jaxflex`` program turns it on for
+its commands (not for ``import jaxflex``, and not for ``jaxflex bench``, whose compile times are
+part of what it measures):
+
+* ``JAXFLEX_CACHE_DIR`` names the folder (default ``$XDG_CACHE_HOME/jaxflex/xla``, else
+  ``~/.cache/jaxflex/xla``); set it to an empty string to keep the cache off;
+* a cache folder the user gave JAX (``JAX_COMPILATION_CACHE_DIR`` or ``jax_compilation_cache_dir``)
+  is left as it is;
+* programs that compile in under ``MIN_COMPILE_S`` are not stored (the many small ones cost
+  more to look up than to compile).
+
+A folder that cannot be created leaves the cache off: it only saves time. Delete the folder to
+clear the cache.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from collections.abc import Mapping
+
+ENV = "JAXFLEX_CACHE_DIR"
+MIN_COMPILE_S = 0.1
+"""Programs compiled faster than this [s] are not written to the cache."""
+
+
+def default_dir(environ: Mapping[str, str] | None = None) -> pathlib.Path:
+    """``$XDG_CACHE_HOME/jaxflex/xla``, or ``~/.cache/jaxflex/xla`` without XDG_CACHE_HOME."""
+    environ = os.environ if environ is None else environ
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return pathlib.Path(base) / "jaxflex" / "xla"
+
+
+def cache_dir(environ: Mapping[str, str] | None = None) -> pathlib.Path | None:
+    """The folder the ``jaxflex`` commands cache compiled programs in, or None (cache off)."""
+    environ = os.environ if environ is None else environ
+    if ENV in environ:
+        value = environ[ENV].strip()
+        return pathlib.Path(value).expanduser() if value else None
+    return default_dir(environ)
+
+
+def enable(environ: Mapping[str, str] | None = None) -> str | None:
+    """Turn JAX's persistent compilation cache on for this process (see the module docstring).
+
+    Returns the cache folder in use (JAX's own if the user set one), or None when it stays off.
+    """
+    import jax
+
+    environ = os.environ if environ is None else environ
+    own = environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir
+    if own:
+        return str(own)
+    folder = cache_dir(environ)
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    if not os.access(folder, os.W_OK):
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
+    return str(folder)
