@@ -225,7 +225,7 @@ def test_robust_evaluate_equals_the_vmapped_cost_and_its_gradient():
     pr = default_problem(t_final=0.1, dt=1e-3, saturate=True)
     plants = build_plants(sample(jax.random.key(5), 5, MILD).params)
     ctrl = pr.controller
-    ref = evaluate_batch_plants(pr, ctrl, plants, "cvar", 0.6)
+    ref = jax.jit(lambda c: evaluate_batch_plants(pr, c, plants, "cvar", 0.6))(ctrl)
     got = robust_evaluate(pr, ctrl, plants, "cvar", 0.6, chunk_size=2)
     assert isinstance(got, tuning.cost.Evaluation)
     np.testing.assert_allclose(got.plant_costs, ref.plant_costs, rtol=1e-12)
@@ -242,9 +242,10 @@ def test_robust_evaluate_equals_the_vmapped_cost_and_its_gradient():
     def ref_cost(g):
         return evaluate_batch_plants(pr, ctrl.replace(gains=g), plants, "mean").cost
 
-    g_ref = jax.grad(ref_cost)(ctrl.gains)
-    g_rev = jax.grad(lambda g: robust_cost(ctrl.replace(gains=g), pr, plants, chunk_size=2))(ctrl.gains)
-    g_fwd = jax.jacfwd(lambda g: robust_cost(ctrl.replace(gains=g), pr, plants, chunk_size=2))(ctrl.gains)
+    # Under jit: called op by op, each gradient would compile every operation on its own.
+    g_ref = jax.jit(jax.grad(ref_cost))(ctrl.gains)
+    g_rev = jax.jit(jax.grad(lambda g: robust_cost(ctrl.replace(gains=g), pr, plants, chunk_size=2)))(ctrl.gains)
+    g_fwd = jax.jit(jax.jacfwd(lambda g: robust_cost(ctrl.replace(gains=g), pr, plants, chunk_size=2)))(ctrl.gains)
     for name in ("lam", "k"):
         np.testing.assert_allclose(getattr(g_rev, name), getattr(g_ref, name), rtol=1e-8)
         np.testing.assert_allclose(getattr(g_fwd, name), getattr(g_ref, name), rtol=1e-8)

@@ -381,9 +381,10 @@ def test_pass_risk_is_the_soft_failure_rate(problem):
     g = jf.SMCGains.create([20.0, 10.0, 10.0], [0.01, 0.1, 0.01], [0.01 / 1000, 1e-4, 1e-5])
     short = _short(problem)
     ctrl = short.controller.replace(gains=g)
-    res = tuning.evaluate_batch_plants(short, ctrl, plants, "pass")
+    # Under jit: called op by op, the vmapped cost and its gradient compile each operation on its own (4x slower).
+    res = jax.jit(lambda c: tuning.evaluate_batch_plants(short, c, plants, "pass"))(ctrl)
     spec = short.spec
-    per = jax.vmap(lambda p: tuning.evaluate(short, ctrl, p))(plants)
+    per = jax.jit(jax.vmap(lambda p: tuning.evaluate(short, ctrl, p)))(plants)
     m = per.metrics
     margin = np.maximum.reduce(
         [
@@ -398,8 +399,12 @@ def test_pass_risk_is_the_soft_failure_rate(problem):
     # The nominal plant passes, its voltage 0.62 in log units inside the limit (108 V of
     # 200 V): its soft failure is ~0.2 %.
     assert per.pass_margin[1] == pytest.approx(np.log(107.56 / 200.0), abs=1e-3) and soft[1] < 3e-3
+
     # It has a gradient.
-    grad = jax.grad(lambda gg: tuning.evaluate_batch_plants(short, ctrl.replace(gains=gg), plants, "pass").cost)(g)
+    def pass_risk(gg):
+        return tuning.evaluate_batch_plants(short, ctrl.replace(gains=gg), plants, "pass").cost
+
+    grad = jax.jit(jax.grad(pass_risk))(g)
     # The binding criterion is PZT 2's peak, set by k_theta at the start: a larger k_theta
     # fails more often, and lambda does not enter.
     assert float(grad.k[0]) > 0 and np.all(np.asarray(grad.lam) == 0)
@@ -424,19 +429,21 @@ def test_pass_risk_counts_a_diverged_plant_as_a_failure_with_zero_gradient(probl
             return robust_evaluate(short, ctrl, pl, "pass", chunk_size=2).cost
         return tuning.evaluate_batch_plants(short, ctrl, pl, "pass").cost
 
-    per = tuning.evaluate_batch_plants(short, short.controller, plants, "mean")
+    # Under jit: called op by op, the vmapped cost and its gradient compile each operation on its own (4x slower).
+    per = jax.jit(lambda c, pl: tuning.evaluate_batch_plants(short, c, pl, "mean"))(short.controller, plants)
     assert not np.isfinite(per.plant_costs[0]) and np.all(np.isfinite(per.plant_costs[1:]))
-    value, grad = jax.value_and_grad(cost)(g, plants)
-    ok_value, ok_grad = jax.value_and_grad(cost)(g, healthy)
+    value_and_grad = jax.jit(jax.value_and_grad(cost), static_argnums=2)
+    value, grad = value_and_grad(g, plants)
+    ok_value, ok_grad = value_and_grad(g, healthy)
     # One failure out of three; the diverged plant adds nothing to the gradient.
     np.testing.assert_allclose(value, (1.0 + 2.0 * ok_value) / 3.0, rtol=1e-12)
     np.testing.assert_allclose(grad.k, 2.0 / 3.0 * np.asarray(ok_grad.k), rtol=1e-9)
     assert float(grad.k[0]) > 0
     # The chunked, checkpointed cost of the tuner agrees, in reverse and in forward mode.
-    c_value, c_grad = jax.value_and_grad(lambda gg: cost(gg, plants, True))(g)
+    c_value, c_grad = value_and_grad(g, plants, True)
     np.testing.assert_allclose(c_value, value, rtol=1e-12)
     np.testing.assert_allclose(c_grad.k, grad.k, rtol=1e-9)
-    fwd = jax.jacfwd(lambda gg: cost(gg, plants, True))(g)
+    fwd = jax.jit(jax.jacfwd(lambda gg: cost(gg, plants, True)))(g)
     np.testing.assert_allclose(fwd.k, grad.k, rtol=1e-9)
     res = tuning.tune(short, iterations=2, plants=plants, risk="pass", chunk_size=2, progress=False)
     assert res.n_rejected == 0 and len(res.history) == 2

@@ -57,6 +57,7 @@ _FIELDS = tuple(f.name for f in dataclasses.fields(jf.LinkParams))
 # Fields that cannot be given a relative spread: the face sign is discrete, the patch
 # positions move through ``patch_shift_m``.
 _NOT_RELATIVE = ("sgn_zc", "r_s", "r_e")
+_RELATIVE_FIELDS = tuple(f for f in _FIELDS if f not in _NOT_RELATIVE)
 _TRUNCATION = 3.0  # the normal kind is truncated at +-3 standard deviations
 
 
@@ -149,7 +150,7 @@ class Uncertainty:
         bound = 1.0 / _TRUNCATION if self.kind == "normal" else 1.0
         for name, spread in self.relative.items():
             if name not in _FIELDS or name in _NOT_RELATIVE:
-                valid = [f for f in _FIELDS if f not in _NOT_RELATIVE]
+                valid = list(_RELATIVE_FIELDS)
                 hint = " (patch positions move through patch_shift_m)" if name in ("r_s", "r_e") else ""
                 raise ValueError(f"Uncertainty.relative: unknown or fixed field {name!r}{hint}; valid: {valid}")
             if not isinstance(spread, (int, float, np.floating, np.integer)) or not math.isfinite(spread):
@@ -244,8 +245,12 @@ def _draw(key: jax.Array, kind: str, shape: tuple[int, ...], dtype: Any) -> jax.
     return jax.random.truncated_normal(key, -_TRUNCATION, _TRUNCATION, shape, dtype)
 
 
-def _sample_one(key, index, nominal, patch_shift, tip, torque, *, relative, kind, shift_patches):
-    relative = dict(relative)
+def _sample_one(key, index, nominal, relative, patch_shift, tip, torque, *, kind):
+    """Sample ``index`` of the stream of ``key``. ``relative`` holds a spread for every field of
+    ``_RELATIVE_FIELDS`` (0 where the field is not varied: its value is then the nominal one
+    exactly, x (1 + 0 z) = x) and ``patch_shift`` is 0 where the patches stay; the spreads are
+    arguments, not constants, so that every distribution of one ``kind`` shares one compiled
+    program (a screen of ten sources compiled ten, ~0.8 s each on a 2-core CPU)."""
     k = jax.random.fold_in(key, index)
     k_fields, k_patch, k_tip, k_torque, k_noise = jax.random.split(k, 5)
     dtype = jnp.result_type(nominal.rho)
@@ -257,21 +262,20 @@ def _sample_one(key, index, nominal, patch_shift, tip, torque, *, relative, kind
         z = _draw(jax.random.fold_in(k_fields, j), kind, jnp.shape(value), dtype)
         deviation[name] = relative[name] * z
         changes[name] = value * (1.0 + deviation[name])
-    if shift_patches:
-        shift = patch_shift * _draw(k_patch, kind, jnp.shape(nominal.r_s), dtype)
-        changes["r_s"] = nominal.r_s + shift
-        changes["r_e"] = nominal.r_e + shift
-        deviation["patch_shift"] = shift
+    shift = patch_shift * _draw(k_patch, kind, jnp.shape(nominal.r_s), dtype)
+    changes["r_s"] = nominal.r_s + shift
+    changes["r_e"] = nominal.r_e + shift
+    deviation["patch_shift"] = shift
     params = dataclasses.replace(nominal, **changes)
     tip_deflection = tip * _draw(k_tip, kind, (), dtype)
     disturbance = torque * _draw(k_torque, kind, (), dtype)
     return params, deviation, tip_deflection, disturbance, jax.random.key_data(k_noise)
 
 
-@functools.lru_cache(maxsize=16)
-def _sampler(relative: tuple[tuple[str, float], ...], kind: str, shift_patches: bool):
-    one = functools.partial(_sample_one, relative=relative, kind=kind, shift_patches=shift_patches)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, None, None, None, None)))
+@functools.lru_cache(maxsize=len(KINDS))
+def _sampler(kind: str):
+    one = functools.partial(_sample_one, kind=kind)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, None, None, None, None, None)))
 
 
 def sample(
@@ -308,17 +312,20 @@ def sample(
         raise ValueError(f"start must be an integer >= 0, got {start!r}")
     uncertainty.validate()
     nominal.validate()
-    relative = {name: float(v) for name, v in uncertainty.relative.items() if v > 0}
+    varied = {name: float(v) for name, v in uncertainty.relative.items() if v > 0}
     index = jnp.arange(start, start + n)
-    draw = _sampler(tuple(sorted(relative.items())), uncertainty.kind, uncertainty.patch_shift_m > 0)
-    params, deviation, tip, torque, noise_key = draw(
+    params, deviation, tip, torque, noise_key = _sampler(uncertainty.kind)(
         key,
         index,
         nominal,
+        {name: varied.get(name, 0.0) for name in _RELATIVE_FIELDS},
         float(uncertainty.patch_shift_m),
         float(uncertainty.tip_deflection_m),
         float(uncertainty.disturbance_torque_Nm),
     )
+    # The deviations of what varies (a field with a spread, the patches if they shift).
+    shifted = uncertainty.patch_shift_m > 0
+    deviation = {k: v for k, v in deviation.items() if k in varied or (k == "patch_shift" and shifted)}
     try:
         params.validate()
     except ValueError as exc:

@@ -31,6 +31,7 @@ import dataclasses
 import math
 import pathlib
 import time
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -128,10 +129,9 @@ def summarize(
     """
     controller = as_controller(problem, controller)
     traj = simulate_response(problem, controller, plant, reference)  # eager checks, the jitted loop
-    # The cost and metrics as one program (op by op, each of their ~200 operations would be
-    # compiled on its own: ~5 s per summary on a 2-core CPU); the reference stays concrete.
     slew = fixed_slew(problem, reference)
-    ev: Evaluation = jax.device_get(jax.jit(lambda tr: evaluate_trajectory(problem, tr, reference, slew))(traj))
+    slew = float(jf.slew(traj)) if slew is None else slew
+    ev: Evaluation = jax.device_get(_evaluator(problem)(traj, slew))
     m = ev.metrics
     settle = float(m.settle_time_s)
     slew_t = float(m.slew_time_s)
@@ -148,6 +148,25 @@ def summarize(
         "cost": float(ev.cost),
         "feasible": bool(ev.feasible),
     }
+
+
+_EVALUATORS: dict[int, tuple[weakref.ref, Callable]] = {}
+
+
+def _evaluator(problem: TuningProblem) -> Callable[[jf.Trajectory, float], Evaluation]:
+    """(trajectory, slew [m]) -> its ``Evaluation``, compiled once per problem: the cost and metrics
+    as one program (op by op, each of their ~200 operations would be compiled on its own: ~5 s per
+    summary on a 2-core CPU), shared by the initial and the tuned summary (the slew, the only thing
+    the reference gives the cost, is an argument: 0.7 s less per ``tune`` on that CPU)."""
+    key = id(problem)
+    hit = _EVALUATORS.get(key)
+    if hit is not None and hit[0]() is problem:
+        return hit[1]
+    if len(_EVALUATORS) >= 8:  # a few problems at a time; the oldest one goes
+        _EVALUATORS.pop(next(iter(_EVALUATORS)))
+    fn = jax.jit(lambda traj, slew: evaluate_trajectory(problem, traj, slew=slew))
+    _EVALUATORS[key] = (weakref.ref(problem), fn)
+    return fn
 
 
 _SMC_DEFAULTS = {"free_lam": True, "free_k": True, "tune_eps": False, "lam_bounds": (1e-3, math.inf), "k_span": 1e6}
