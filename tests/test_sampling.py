@@ -127,3 +127,23 @@ def test_parse_spread():
     for bad in ("d31", "=0.1", "d31=five"):
         with pytest.raises(ValueError, match="NAME=VALUE"):
             parse_spread(bad)
+
+
+def test_every_distribution_of_one_kind_shares_one_compiled_sampler():
+    from tuning import sampling
+
+    nominal = jf.LinkParams.paper()
+    draw = sampling._sampler("uniform")
+    before = draw._cache_size()
+    one = sample(jax.random.key(2), 8, Uncertainty(relative={"E": 0.1}, patch_shift_m=0.0))
+    both = sample(jax.random.key(2), 8, Uncertainty(relative={"E": 0.1, "rho": 0.05}, patch_shift_m=1e-3))
+    sample(jax.random.key(2), 8, Uncertainty())
+    assert draw._cache_size() - before <= 1  # three distributions, at most one new program
+    # A field without a spread keeps its nominal value exactly, and so do patches that do not shift.
+    for name in ("rho", "d31", "J_m", "r_s", "r_e"):
+        value = np.asarray(getattr(nominal, name))
+        np.testing.assert_array_equal(np.asarray(getattr(one.params, name)), np.broadcast_to(value, (8, *value.shape)))
+    assert set(one.deviation) == {"E"} and set(both.deviation) == {"E", "rho", "patch_shift"}
+    # A field's draw does not depend on which other fields vary.
+    np.testing.assert_array_equal(np.asarray(one.params.E), np.asarray(both.params.E))
+    assert not np.array_equal(np.asarray(both.params.r_s), np.asarray(one.params.r_s))
