@@ -610,7 +610,7 @@ def simulate_batch(
     Each RK4 stage then makes the plant's products one (n, n) x (n, B) matrix product over
     contiguous rows and every element-wise operation runs along the batch, where ``vmap`` of
     ``simulate`` carries (B, n_states) and works on rows of n_states. Same results as
-    ``jax.vmap(simulate, in_axes=...)`` (to round-off), 1.5-2.3x faster on the CPU for a gain
+    ``jax.vmap(simulate, in_axes=...)`` (to round-off), 1.5-2.4x faster on the CPU for a gain
     sweep (``jaxflex bench``, row 2); works under ``jit``, ``grad`` and sharding of the batch
     (put the batched leaves on a mesh: the batch axis is the states' last).
 
