@@ -29,7 +29,7 @@ import numpy as np
 
 from ._recorders import Recorder, Store
 from ._trajectory import Trajectory
-from ._validation import check_model_finite, check_positive, check_shape, fmt, is_concrete
+from ._validation import check_model_finite, check_positive, check_shape, fmt, is_concrete, tracing
 from .plant import Model
 from .references import Reference, Setpoint, as_reference
 
@@ -387,10 +387,16 @@ def _check_loop(plant: Any, controller: Any, batch: bool = False) -> None:
 def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool) -> tuple[float, float]:
     """(fastest closed-loop rate, fastest open-loop rate or 0) [1/s]."""
     _check_loop(plant, controller, batch)
-    # Concrete plant and controller inside an outer trace (e.g. jit over the reference alone):
-    # evaluate the Jacobian now rather than staging it into that trace.
-    with jax.ensure_compile_time_eval():
-        jac = jax.vmap(_jacobian, in_axes=(None, 0))(plant, controller) if batch else _jacobian(plant, controller)
+    def jacobian():
+        return jax.vmap(_jacobian, in_axes=(None, 0))(plant, controller) if batch else _jacobian(plant, controller)
+
+    if tracing():
+        # Concrete plant and controller inside an outer trace (e.g. jit over the reference alone):
+        # evaluate the Jacobian now rather than staging it into that trace (operation by operation).
+        with jax.ensure_compile_time_eval():
+            jac = jacobian()
+    else:  # the compiled Jacobian: one program per controller type, ~6 ms less per eager simulate
+        jac = jacobian()
     jac = np.asarray(jac, dtype=float)
     if not np.all(np.isfinite(jac)):
         raise ValueError("the linearised closed loop is not finite: check the controller's gains and the plant")

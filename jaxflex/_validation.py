@@ -20,6 +20,14 @@ def is_concrete(*values: Any) -> bool:
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
 
 
+def tracing() -> bool:
+    """True while a ``jit`` (or another staging transformation) traces the caller: a new array is
+    then one of its tracers. Concrete values can still be evaluated there, but only under
+    ``jax.ensure_compile_time_eval``, which runs a jitted function operation by operation."""
+    zero = np.zeros((), np.float32)  # (jnp.zeros(()) is not staged: a scalar broadcast is folded)
+    return isinstance(jax.lax.add(zero, zero), jax.core.Tracer)
+
+
 def fmt(value: Any) -> str:
     """Short, readable rendering of a scalar or array value for error messages."""
     arr = np.asarray(value)

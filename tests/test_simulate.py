@@ -89,9 +89,7 @@ def test_vmap_equals_loop(setup):
     y_refs = jnp.array([[0.8, 1e-4, 1e-5], [0.5, 0.0, 0.0], [-0.3, -1e-4, 2e-5]])
     x0s = jnp.zeros((3, 6)).at[:, 1].set(jnp.array([1e-4, -2e-4, 0.0]))
     plants = jax.vmap(jf.build_model)(jax.vmap(lambda s: params.replace(E=params.E * s))(jnp.array([0.98, 1.0, 1.03])))
-    batched = jax.vmap(lambda g, y, x, p: sim(model, dec, g, y, x0=x, plant=p, **kw))(
-        gains, y_refs, x0s, plants
-    )
+    batched = jax.vmap(lambda g, y, x, p: sim(model, dec, g, y, x0=x, plant=p, **kw))(gains, y_refs, x0s, plants)
     for i in range(3):
         g = jf.SMCGains(lam[i], k[i], k[i] / 1000)
         plant = jax.tree_util.tree_map(lambda a, i=i: a[i], plants)
@@ -239,3 +237,30 @@ def test_gains_create_broadcasts_batches():
     batch = jf.SMCGains.create(jnp.array([[5.0], [10.0]]), jnp.array([10.0, 0.1, 0.01]), 1e-3)
     assert batch.lam.shape == batch.k.shape == batch.eps.shape == (2, 3)
     np.testing.assert_array_equal(np.asarray(batch.lam[1]), 10.0)
+
+
+def test_the_step_size_check_is_the_same_compiled_outside_a_trace_and_eager_inside_one(setup):
+    from jaxflex._validation import tracing
+
+    model = setup[1]
+    seen = {"top": tracing()}
+    jax.jit(lambda x: seen.__setitem__("jit", tracing()) or x)(1.0)
+    jax.vmap(lambda x: seen.__setitem__("vmap", tracing()) or x)(jnp.ones(2))
+    jax.grad(lambda x: seen.__setitem__("grad", tracing()) or x)(1.0)
+    # Staged only under jit; vmap and grad at the top level evaluate concrete values as they go.
+    assert seen == {"top": False, "jit": True, "vmap": False, "grad": False}
+    ctrl = jf.LQR.build(model)  # no named rates: the bound comes from the Jacobian's eigenvalues
+    inside = {}
+
+    def traced(r):
+        inside["dt"] = jf.max_stable_dt(model, ctrl, 10.0)  # concrete plant and controller in a trace
+        return r
+
+    jax.jit(traced)(1.0)
+    np.testing.assert_allclose(inside["dt"], jf.max_stable_dt(model, ctrl, 10.0), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(lambda: jf.closed_loop_jacobian(model, ctrl))()),
+        np.asarray(jf.closed_loop_jacobian(model, ctrl)),
+        rtol=1e-12,
+        atol=1e-9,
+    )

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxflex as jf
+from jaxflex._validation import tracing as _tracing
 
 from .problem import TuningProblem
 
@@ -176,9 +177,18 @@ def fixed_slew(problem: TuningProblem, reference: Any = None) -> float | None:
     ref = jf.as_reference(problem.reference if reference is None else reference)
     if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(ref)):
         return None
-    with jax.ensure_compile_time_eval():  # concrete leaves under a jit: evaluate now, not in the trace
-        r = ref(jnp.asarray(problem.t_final, dtype=jnp.result_type(problem.model.A)))[0]
+    dtype = jnp.result_type(problem.model.A)
+    if _tracing():
+        with jax.ensure_compile_time_eval():  # concrete leaves under a jit: evaluate now, not in the trace
+            r = ref(jnp.asarray(problem.t_final, dtype=dtype))[0]
+    else:  # compiled: one program per reference type, where op by op each operation compiles on its own
+        r = _position_at(ref, np.asarray(problem.t_final, dtype=dtype))
     return float(np.asarray(r)[0])  # from rest at zero: y_1(0) = 0
+
+
+@jax.jit
+def _position_at(reference: Any, t: jax.Array) -> jax.Array:
+    return reference(t)[0]
 
 
 def cost_terms(problem: TuningProblem, traj: jf.Trajectory, slew: Any = None) -> CostTerms:
