@@ -31,7 +31,6 @@ import dataclasses
 import math
 import pathlib
 import time
-import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -150,22 +149,21 @@ def summarize(
     }
 
 
-_EVALUATORS: dict[int, tuple[weakref.ref, Callable]] = {}
+_EVALUATORS: list[tuple[TuningProblem, Callable]] = []
 
 
 def _evaluator(problem: TuningProblem) -> Callable[[jf.Trajectory, float], Evaluation]:
     """(trajectory, slew [m]) -> its ``Evaluation``, compiled once per problem: the cost and metrics
     as one program (op by op, each of their ~200 operations would be compiled on its own: ~5 s per
     summary on a 2-core CPU), shared by the initial and the tuned summary (the slew, the only thing
-    the reference gives the cost, is an argument: 0.7 s less per ``tune`` on that CPU)."""
-    key = id(problem)
-    hit = _EVALUATORS.get(key)
-    if hit is not None and hit[0]() is problem:
-        return hit[1]
-    if len(_EVALUATORS) >= 8:  # a few problems at a time; the oldest one goes
-        _EVALUATORS.pop(next(iter(_EVALUATORS)))
+    the reference gives the cost, is an argument: 0.7 s less per ``tune`` on that CPU). The last few
+    problems keep theirs."""
+    for known, fn in _EVALUATORS:
+        if known is problem:
+            return fn
     fn = jax.jit(lambda traj, slew: evaluate_trajectory(problem, traj, slew=slew))
-    _EVALUATORS[key] = (weakref.ref(problem), fn)
+    _EVALUATORS.append((problem, fn))
+    del _EVALUATORS[:-8]
     return fn
 
 
