@@ -19,6 +19,7 @@ refuses a step size beyond that limit and says which one to use.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 from typing import Any
@@ -387,16 +388,11 @@ def _check_loop(plant: Any, controller: Any, batch: bool = False) -> None:
 def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool) -> tuple[float, float]:
     """(fastest closed-loop rate, fastest open-loop rate or 0) [1/s]."""
     _check_loop(plant, controller, batch)
-    def jacobian():
-        return jax.vmap(_jacobian, in_axes=(None, 0))(plant, controller) if batch else _jacobian(plant, controller)
-
-    if tracing():
-        # Concrete plant and controller inside an outer trace (e.g. jit over the reference alone):
-        # evaluate the Jacobian now rather than staging it into that trace (operation by operation).
-        with jax.ensure_compile_time_eval():
-            jac = jacobian()
-    else:  # the compiled Jacobian: one program per controller type, ~6 ms less per eager simulate
-        jac = jacobian()
+    # Concrete plant and controller inside an outer trace (e.g. jit over the reference alone): evaluate
+    # the Jacobian now, operation by operation, rather than staging it into that trace; outside a
+    # trace, the compiled Jacobian (one program per controller type, ~6 ms less per eager simulate).
+    with jax.ensure_compile_time_eval() if tracing() else contextlib.nullcontext():
+        jac = jax.vmap(_jacobian, in_axes=(None, 0))(plant, controller) if batch else _jacobian(plant, controller)
     jac = np.asarray(jac, dtype=float)
     if not np.all(np.isfinite(jac)):
         raise ValueError("the linearised closed loop is not finite: check the controller's gains and the plant")

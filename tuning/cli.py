@@ -39,6 +39,7 @@ from .argtypes import seed as seed_arg
 from .baseline import METHODS, search
 from .config import load_config, problem_from_config, tuner_kwargs
 from .export import write_controller
+from .gradient import FORWARD_MAX_PARAMS
 from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
 from .report import format_table, plot_history, plot_response, plot_sweep
 from .space import gain_space, get_path, smc_gains
@@ -549,8 +550,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--gradient",
         choices=("auto", "forward", "reverse"),
-        help="override tuner.gradient: auto (default: forward sensitivities for <= 2 parameters on one plant), "
-        "forward or reverse; the same gradient to round-off",
+        help=f"override tuner.gradient: auto (default: forward sensitivities for <= {FORWARD_MAX_PARAMS} parameters "
+        "on one plant), forward or reverse; the same gradient to round-off",
     )
     p.add_argument("--tune-eps", action="store_true", help="also tune each channel's switching rate k/eps")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
