@@ -1033,8 +1033,9 @@ def row_monte_carlo(sizes: Sizes) -> dict[str, Any]:
     n_modes = problem.model.n_modes
 
     def study():
-        # One device: with several CPU devices (--cpu-devices) the sharded study does not
-        # return on jax 0.10 (its result never becomes ready); the batch row shards instead.
+        # One device, the CLI's default: the row is the per-trajectory rate of one program. Sharded
+        # over several CPU devices the study gives the same numbers to the bit
+        # (tests/test_montecarlo_sharding.py); row 2 measures what sharding buys.
         return tuning.monte_carlo(controller, samples, problem, progress=False, devices=1)
 
     t_first = time.perf_counter()

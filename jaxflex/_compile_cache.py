@@ -15,6 +15,11 @@ part of what it measures):
 * programs that compile in under ``MIN_COMPILE_S`` are not stored (the many small ones cost
   more to look up than to compile).
 
+The folder is kept under ``MAX_BYTES`` (``JAXFLEX_CACHE_MAX_MB`` sets another size in MiB): when a
+command starts with more in it, the programs written longest ago are deleted until it fits (JAX's own
+bound, ``jax_compilation_cache_max_size``, needs the ``filelock`` package, which jaxflex does not
+depend on). A deleted program that is still in use is compiled once more and written again.
+
 A folder that cannot be created leaves the cache off: it only saves time. Delete the folder to
 clear the cache.
 """
@@ -28,6 +33,9 @@ from collections.abc import Mapping
 ENV = "JAXFLEX_CACHE_DIR"
 MIN_COMPILE_S = 0.1
 """Programs compiled faster than this [s] are not written to the cache."""
+MAX_ENV = "JAXFLEX_CACHE_MAX_MB"
+MAX_BYTES = 256 * 2**20
+"""Default bound on the cache folder [bytes] (a job's programs take a few hundred kB)."""
 
 
 def default_dir(environ: Mapping[str, str] | None = None) -> pathlib.Path:
@@ -66,6 +74,49 @@ def enable(environ: Mapping[str, str] | None = None) -> str | None:
         return None
     if not os.access(folder, os.W_OK):
         return None
+    prune(folder, max_bytes(environ))
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
     return str(folder)
+
+
+def max_bytes(environ: Mapping[str, str] | None = None) -> int:
+    """The bound on the cache folder [bytes]: ``JAXFLEX_CACHE_MAX_MB`` MiB, else ``MAX_BYTES``."""
+    environ = os.environ if environ is None else environ
+    value = environ.get(MAX_ENV, "").strip()
+    if not value:
+        return MAX_BYTES
+    try:
+        mb = float(value)
+    except ValueError:
+        mb = -1.0
+    if not mb >= 0.0:  # also NaN
+        raise ValueError(f"{MAX_ENV} must be a size in MiB >= 0, got {value!r}")
+    return int(mb * 2**20)
+
+
+def prune(folder: pathlib.Path, limit: int) -> list[pathlib.Path]:
+    """Delete the files of ``folder`` written longest ago until the rest take at most ``limit``
+    bytes; returns the deleted paths. A file another process deletes or replaces meanwhile is
+    skipped (a cache only loses a program, which is then compiled again)."""
+    files = []
+    for entry in os.scandir(folder):
+        try:
+            if entry.is_file(follow_symlinks=False):
+                st = entry.stat(follow_symlinks=False)
+                files.append((st.st_mtime, entry.name, st.st_size))
+        except OSError:
+            continue
+    total = sum(size for _, _, size in files)
+    deleted = []
+    for _, name, size in sorted(files):
+        if total <= limit:
+            break
+        path = folder / name
+        try:
+            path.unlink()
+        except OSError:
+            continue
+        total -= size
+        deleted.append(path)
+    return deleted

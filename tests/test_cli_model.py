@@ -83,6 +83,30 @@ def test_written_files_get_the_umask_mode_not_0600(tmp_path):
         os.umask(old)
 
 
+def test_the_cache_folder_is_pruned_oldest_first_to_its_bound(tmp_path, monkeypatch):
+    for i, size in enumerate((400, 300, 200, 100)):  # written in this order: 0 oldest
+        path = tmp_path / f"p{i}"
+        path.write_bytes(b"x" * size)
+        os.utime(path, (1e9 + i, 1e9 + i))
+    assert _compile_cache.prune(tmp_path, 1000) == []
+    assert _compile_cache.prune(tmp_path, 350) == [tmp_path / "p0", tmp_path / "p1"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p2", "p3"]
+    assert _compile_cache.prune(tmp_path, 0) == [tmp_path / "p2", tmp_path / "p3"]
+    assert _compile_cache.max_bytes({}) == _compile_cache.MAX_BYTES
+    assert _compile_cache.max_bytes({"JAXFLEX_CACHE_MAX_MB": "1.5"}) == 3 * 2**19
+    for bad in ("-1", "nan", "lots"):
+        with pytest.raises(ValueError, match=f"JAXFLEX_CACHE_MAX_MB must be a size in MiB >= 0, got '{bad}'"):
+            _compile_cache.max_bytes({"JAXFLEX_CACHE_MAX_MB": bad})
+    # From the program: one line, exit 2, before any computation.
+    monkeypatch.setenv("JAXFLEX_CACHE_MAX_MB", "lots")
+    monkeypatch.setenv("JAXFLEX_CACHE_DIR", str(tmp_path / "c"))
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxflex.cli", "model"], capture_output=True, text=True, env=dict(os.environ)
+    )
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip() == "jaxflex model: error: JAXFLEX_CACHE_MAX_MB must be a size in MiB >= 0, got 'lots'"
+
+
 def _model_json(env_changes):
     env = {k: v for k, v in os.environ.items() if k not in ("JAXFLEX_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR")}
     env.update(env_changes)
@@ -102,7 +126,18 @@ def test_commands_keep_compiled_programs_in_the_cache_folder(tmp_path):
     entries = sorted(p.name for p in folder.iterdir())
     assert entries, "no compiled program was written"
     assert _model_json({"XDG_CACHE_HOME": str(xdg)}) == first
-    assert sorted(p.name for p in folder.iterdir()) == entries  # the same programs, the same keys
+    # The same programs under the same keys (a program compiled in about MIN_COMPILE_S may be written
+    # by one run and not the other: it was fast enough only once).
+    assert set(entries) <= {p.name for p in folder.iterdir()}
+    entries = sorted(p.name for p in folder.iterdir())
+    # Over its bound the folder loses the programs written longest ago, at the next command's start.
+    size = sum(p.stat().st_size for p in folder.iterdir())
+    junk = folder / "old-program"
+    junk.write_bytes(b"0" * 2**20)
+    os.utime(junk, (1e9, 1e9))
+    limit_mb = (size + 1000) / 2**20
+    assert _model_json({"XDG_CACHE_HOME": str(xdg), "JAXFLEX_CACHE_MAX_MB": f"{limit_mb:.6f}"}) == first
+    assert not junk.exists() and set(entries) <= {p.name for p in folder.iterdir()}
     off = tmp_path / "off"
     assert _model_json({"XDG_CACHE_HOME": str(off), "JAXFLEX_CACHE_DIR": ""}) == first
     assert not off.exists()

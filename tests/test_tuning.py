@@ -467,6 +467,35 @@ def test_robust_tuning_over_a_batch_of_plants(problem):
     assert res.history[0]["cost"] == pytest.approx(float(start.cost), rel=1e-10)
 
 
+def test_eager_evaluation_is_one_compiled_program_with_the_traced_numbers(problem):
+    from tuning.cost import compiled_evaluation, evaluate_trajectory, simulate_response
+
+    gains = problem.controller.gains
+    other = problem.controller.replace(gains=jf.SMCGains(gains.lam, gains.k * 1.5, gains.eps * 1.5))
+    compiled = compiled_evaluation(problem)
+    before = compiled._cache_size()
+    for ctrl in (problem.controller, other):
+        ev = tuning.evaluate(problem, ctrl)
+        # The same numbers as the operation-by-operation evaluation of the same response.
+        want = evaluate_trajectory(problem, simulate_response(problem, ctrl))
+        assert float(ev.cost) == pytest.approx(float(want.cost), rel=1e-12)
+        np.testing.assert_allclose(ev.metrics.peak_voltage_V, want.metrics.peak_voltage_V, rtol=1e-12)
+        assert float(ev.metrics.settle_time_s) == pytest.approx(float(want.metrics.settle_time_s), rel=1e-12)
+    assert compiled_evaluation(problem) is compiled
+    assert compiled._cache_size() - before <= 1  # two controllers, one program
+    # Over a batch of plants: the eager call equals the one traced under the caller's jit.
+    params = jf.LinkParams.paper()
+    plants = jax.vmap(jf.build_model)(
+        jax.tree_util.tree_map(lambda *a: jnp.stack(a), params, params.replace(E=params.E * 1.02))
+    )
+    eager = tuning.evaluate_batch_plants(problem, other, plants, "cvar", 0.5)
+    traced = jax.jit(lambda c: tuning.evaluate_batch_plants(problem, c, plants, "cvar", 0.5))(other)
+    np.testing.assert_allclose(eager.plant_costs, traced.plant_costs, rtol=1e-12)
+    assert float(eager.cost) == pytest.approx(float(traced.cost), rel=1e-12)
+    with pytest.raises(ValueError, match="risk must be one of"):
+        tuning.evaluate_batch_plants(problem, other, plants, "worst")
+
+
 def test_lbfgs_option_counts_line_search_simulations(problem):
     res = tuning.tune(problem, iterations=3, optimizer="lbfgs", progress=False)
     assert res.history[-1]["cost"] < res.history[0]["cost"]

@@ -250,10 +250,41 @@ def evaluate(
 
     ``controller``, ``plant`` and ``reference`` default to the problem's. The settle time
     of ``metrics`` is the last time outside ``spec.settle_tol`` of the slew (``inf`` if it
-    never settled); ``feasible`` means every commanded voltage within its limit.
+    never settled); ``feasible`` means every commanded voltage within its limit. Called outside
+    a trace, the simulation keeps ``jf.simulate``'s eager checks and the cost and metrics run as one
+    compiled program (``compiled_evaluation``).
     """
-    traj = simulate_response(problem, controller, plant, reference)
-    return evaluate_trajectory(problem, traj, reference)
+    traj = simulate_response(problem, controller, plant, reference)  # outside a trace: eager checks, the jitted loop
+    if _tracing():
+        return evaluate_trajectory(problem, traj, reference)
+    slew = fixed_slew(problem, reference)
+    return compiled_evaluation(problem)(traj, float(jf.slew(traj)) if slew is None else slew)
+
+
+_COMPILED: list[tuple[TuningProblem, Any, Any]] = []
+
+
+def _compiled(problem: TuningProblem, key: Any, make: Any) -> Any:
+    """The compiled function ``make()`` of ``problem`` (by identity: a problem holds arrays and is not
+    hashable) and ``key``; the last few are kept."""
+    for known, k, fn in _COMPILED:
+        if known is problem and k == key:
+            return fn
+    fn = make()
+    _COMPILED.append((problem, key, fn))
+    del _COMPILED[:-16]
+    return fn
+
+
+def compiled_evaluation(problem: TuningProblem) -> Any:
+    """(trajectory, slew [m]) -> its ``Evaluation`` (``evaluate_trajectory``), compiled once per
+    problem: the cost and metrics as one program. Op by op each of their ~200 operations is
+    dispatched on its own (and compiled on its own the first time: seconds on a 2-core CPU);
+    ``evaluate`` and ``evaluate_batch_plants`` called outside a trace, and the tuner's summaries,
+    go through it. The slew, the only thing the reference gives the cost, is an argument."""
+    return _compiled(
+        problem, "evaluation", lambda: jax.jit(lambda traj, slew: evaluate_trajectory(problem, traj, slew=slew))
+    )
 
 
 def evaluate_trajectory(
@@ -345,9 +376,17 @@ def evaluate_batch_plants(
     reference: Any = None,
 ) -> Evaluation:
     """``evaluate`` over a batch of plants (a ``jf.Model`` with a leading batch axis), aggregated
-    by ``aggregate_plants`` (one ``vmap``; ``tuning.robust_evaluate`` bounds the memory)."""
+    by ``aggregate_plants`` (one ``vmap``; ``tuning.robust_evaluate`` bounds the memory). Called
+    outside a trace it runs as one compiled program per (problem, risk, cvar_alpha)."""
     controller = problem.controller if controller is None else controller
     reference = problem.reference if reference is None else reference
+    if not _tracing():  # one program, not ~200 operations dispatched (and first compiled) one by one
+        fn = _compiled(
+            problem,
+            ("batch", risk, float(cvar_alpha)),
+            lambda: jax.jit(lambda c, p, r: evaluate_batch_plants(problem, c, p, risk, cvar_alpha, r)),
+        )
+        return fn(controller, plants, reference)
     one = evaluate_plant(problem, risk)
     per_plant = jax.vmap(lambda p: one(controller, reference, p))(plants)
     return aggregate_plants(per_plant, risk, cvar_alpha)

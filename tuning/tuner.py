@@ -40,7 +40,7 @@ import numpy as np
 import jaxflex as jf
 
 from .checkpoint import Checkpointer, fingerprint
-from .cost import RISKS, Evaluation, evaluate_trajectory, fixed_slew, simulate_response
+from .cost import RISKS, Evaluation, compiled_evaluation, fixed_slew, simulate_response
 from .gradient import check_gradient
 from .problem import TuningProblem
 from .space import Space, as_controller, gain_space, smc_gains
@@ -130,7 +130,7 @@ def summarize(
     traj = simulate_response(problem, controller, plant, reference)  # eager checks, the jitted loop
     slew = fixed_slew(problem, reference)
     slew = float(jf.slew(traj)) if slew is None else slew
-    ev: Evaluation = jax.device_get(_evaluator(problem)(traj, slew))
+    ev: Evaluation = jax.device_get(compiled_evaluation(problem)(traj, slew))
     m = ev.metrics
     settle = float(m.settle_time_s)
     slew_t = float(m.slew_time_s)
@@ -147,24 +147,6 @@ def summarize(
         "cost": float(ev.cost),
         "feasible": bool(ev.feasible),
     }
-
-
-_EVALUATORS: list[tuple[TuningProblem, Callable]] = []
-
-
-def _evaluator(problem: TuningProblem) -> Callable[[jf.Trajectory, float], Evaluation]:
-    """(trajectory, slew [m]) -> its ``Evaluation``, compiled once per problem: the cost and metrics
-    as one program (op by op, each of their ~200 operations would be compiled on its own: ~5 s per
-    summary on a 2-core CPU), shared by the initial and the tuned summary (the slew, the only thing
-    the reference gives the cost, is an argument: 0.7 s less per ``tune`` on that CPU). The last few
-    problems keep theirs."""
-    for known, fn in _EVALUATORS:
-        if known is problem:
-            return fn
-    fn = jax.jit(lambda traj, slew: evaluate_trajectory(problem, traj, slew=slew))
-    _EVALUATORS.append((problem, fn))
-    del _EVALUATORS[:-8]
-    return fn
 
 
 _SMC_DEFAULTS = {"free_lam": True, "free_k": True, "tune_eps": False, "lam_bounds": (1e-3, math.inf), "k_span": 1e6}
