@@ -277,6 +277,69 @@ def _run(plant, controller, reference, x0, u_limit, dt, b_w, noise, tangents, *,
 _run_jit = jax.jit(_run, static_argnames=("n_steps", "record", "unroll", "batch"))
 
 
+@functools.lru_cache(maxsize=64)
+def _vmap_aware(n_steps: int, record: Recorder, unroll: int):
+    """One trajectory's loop (``_run``) whose ``jax.vmap`` runs state-major.
+
+    Under ``vmap`` over controllers, references or initial states on one plant (the plant, the
+    limits, dt, the disturbance and the noise shared), the batch takes ``simulate_batch``'s loop:
+    the states as one (n_states, B) array, each stage's products over contiguous rows, where a
+    plain ``vmap`` carries (B, n_states) and transposes the controller's products back and forth
+    (README, "Speed on the CPU"). Any other batch takes the plain ``vmap``. Derivatives are the
+    plain loop's (a ``custom_jvp`` whose rule is ``jax.jvp`` of it), so ``grad``, ``jacfwd``
+    and their ``vmap`` are what they were; only the value of a ``vmap`` changes its loop."""
+
+    def plain(args):
+        return _run(*args, None, n_steps=n_steps, record=record, unroll=unroll)
+
+    def tied(args):
+        # plain, with every output tied to every input by a select that is never taken: under vmap
+        # each output is then batched, as the vmap rule declares its outputs. (Batching fixes a
+        # custom_jvp's output batch axes from the function when it is traced; its rule, batched
+        # later under differentiation, must give the same.) XLA removes the select.
+        never = jnp.zeros((), bool)
+        for leaf in jax.tree_util.tree_leaves(args):
+            if jnp.size(leaf):
+                first = jnp.ravel(leaf)[0]
+                never = never | (first != first)
+        never = never & False
+        return jax.tree_util.tree_map(lambda o: jnp.where(never, jnp.zeros_like(o), o), plain(args))
+
+    @jax.custom_batching.custom_vmap
+    def batchable(args):
+        return plain(args)
+
+    @batchable.def_vmap
+    def _rule(axis_size, in_batched, args):
+        (in_batched,) = in_batched  # one flag per leaf of args
+        flags = [tuple(jax.tree_util.tree_leaves(b)) for b in in_batched]
+        plant_b, c_b, r_b, x0_b, *shared_b = flags
+        if any(plant_b) or any(any(b) for b in shared_b) or not any(c_b + r_b + x0_b):
+            axes = jax.tree_util.tree_map(lambda b: 0 if b else None, in_batched)
+            out = jax.vmap(plain, in_axes=(axes,), axis_size=axis_size)(args)
+        else:
+            plant, controller, reference, x0, *rest = args
+            batch = _Batch(axis_size, c_b, r_b, bool(x0_b and x0_b[0]))
+            out = _run(plant, controller, reference, x0, *rest, None, n_steps=n_steps, record=record,
+                       unroll=unroll, batch=batch)  # fmt: skip
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    @jax.custom_jvp
+    def run(args):
+        return batchable(args)
+
+    @run.defjvp
+    def _run_jvp(primals, tangents):
+        return jax.jvp(tied, primals, tangents)
+
+    return run
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "record", "unroll"))
+def _simulate_jit(args, *, n_steps, record, unroll):
+    return _vmap_aware(n_steps, record, unroll)(args)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Batch:
     """Which leaves of a ``simulate_batch`` run carry the batch (its leading axis, of length
@@ -536,8 +599,10 @@ def simulate(
         samples, t = 0 first.
 
     Works under ``jit``, ``vmap`` (over the controller's and the reference's leaves, x0,
-    plant, u_limit, disturbance, noise) and ``grad``. Outside of tracing the inputs are
-    checked first, including RK4's step-size limit (``max_stable_dt``).
+    plant, u_limit, disturbance, noise) and ``grad``. A ``vmap`` over controllers, references
+    or x0 alone (one plant) integrates state-major, as ``simulate_batch`` does; derivatives
+    always take the plain loop. Outside of tracing the inputs are checked first, including
+    RK4's step-size limit (``max_stable_dt``).
 
     Example:
         >>> model = build_model(LinkParams.paper())
@@ -546,7 +611,7 @@ def simulate(
     """
     n_steps, record = _recorder(t_final, dt, record, save_every, unroll)
     args = _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise)
-    return _run_jit(*args, None, n_steps=n_steps, record=record, unroll=int(unroll))
+    return _simulate_jit(args, n_steps=n_steps, record=record, unroll=int(unroll))
 
 
 def _leaf_flags(name: str, tree: Any, axes: Any) -> tuple[bool, ...]:
@@ -610,11 +675,12 @@ def simulate_batch(
     one plant, integrated state-major: the loop carries the states as one (n_states, B) array.
 
     Each RK4 stage then makes the plant's products one (n, n) x (n, B) matrix product over
-    contiguous rows and every element-wise operation runs along the batch, where ``vmap`` of
-    ``simulate`` carries (B, n_states) and works on rows of n_states. Same results as
-    ``jax.vmap(simulate, in_axes=...)`` (to round-off), 1.5-2.4x faster on the CPU for a gain
-    sweep (``jaxflex bench``, row 2); works under ``jit``, ``grad`` and sharding of the batch
-    (put the batched leaves on a mesh: the batch axis is the states' last).
+    contiguous rows and every element-wise operation runs along the batch, where a plain
+    ``vmap`` carries (B, n_states) and works on rows of n_states (1.5-2.4x slower on the CPU,
+    ``jaxflex bench`` row 2). ``jax.vmap(simulate, in_axes=...)`` over controllers, references
+    or x0 takes this loop too and gives the same numbers; ``simulate_batch`` states the batch
+    (``axes``) and checks it. Works under ``jit``, ``grad`` and sharding of the batch (put the
+    batched leaves on a mesh: the batch axis is the states' last).
 
     Args:
         plant: the one plant of every trajectory (vmap ``simulate`` over plants instead).

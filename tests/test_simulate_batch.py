@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -44,13 +45,43 @@ def _vmapped(model, ctrls, axes, reference, ref_axes=None, x0=None, **kw):
     )
 
 
+def _looped(model, ctrls, axes, reference, **kw):
+    """One ``simulate`` per controller of the batch, stacked: the reference of both batched forms."""
+    from jaxflex._integrate import _leaf_flags
+
+    flags = _leaf_flags("controllers", ctrls, axes)
+    leaves, treedef = jax.tree_util.tree_flatten(ctrls)
+    size = next(leaf.shape[0] for leaf, f in zip(leaves, flags) if f)
+    runs = [
+        jf.simulate(model, treedef.unflatten([x[j] if f else x for x, f in zip(leaves, flags)]), reference, **kw)
+        for j in range(size)
+    ]
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *runs)
+
+
+def _scan_carries(jaxpr):
+    """The carry shapes of every scan in a (closed) jaxpr, nested ones included."""
+    shapes = []
+    for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            n_c, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
+            shapes += [tuple(v.aval.shape) for v in eqn.invars[n_c : n_c + n_carry]]
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            shapes += _scan_carries(sub)
+    return shapes
+
+
 def test_equals_vmap_of_simulate_for_trajectories_and_metrics(setup):
     model, ctrls, axes = setup
     y_ref = jnp.array([L * np.pi / 4, 1e-4, 1e-5])
     for record in (jf.Store(1), jf.Store(500), jf.RunningMetrics()):
-        a = jf.simulate_batch(model, ctrls, y_ref, axes=axes, record=record, u_limit=[10.0, 200.0, 200.0], **KW)
-        b = _vmapped(model, ctrls, axes, y_ref, record=record, u_limit=[10.0, 200.0, 200.0], **KW)
-        assert type(a) is type(b)
+        kw = dict(record=record, u_limit=[10.0, 200.0, 200.0], **KW)
+        a = jf.simulate_batch(model, ctrls, y_ref, axes=axes, **kw)
+        b = _vmapped(model, ctrls, axes, y_ref, **kw)
+        c = _looped(model, ctrls, axes, y_ref, **kw)
+        assert type(a) is type(b) is type(c)
+        _close(a, c)
+        _close(b, c)
         _close(a, b)
     traj = jf.simulate_batch(model, ctrls, y_ref, axes=axes, save_every=500, **KW)
     assert traj.x.shape == (4, 5, 6) and traj.u.shape == (4, 5, 3)
@@ -99,6 +130,51 @@ def test_jit_grad_and_a_controller_written_outside_the_library(setup):
     a = jf.simulate_batch(model, pds, y_ref, axes=pd_axes, save_every=500, **KW)
     b = jax.vmap(lambda c: jf.simulate(model, c, y_ref, save_every=500, **KW), in_axes=(pd_axes,))(pds)
     _close(a, b)
+
+
+def test_vmap_of_simulate_runs_state_major_with_the_plain_derivatives(setup):
+    model, ctrls, axes = setup
+    y_ref = jnp.array([L * np.pi / 4, 0.0, 0.0])
+    kw = dict(save_every=500, **KW)
+
+    def final(c):
+        return jf.simulate(model, c, y_ref, **kw).x[-1]
+
+    batched = jax.vmap(final, in_axes=(axes,))
+    # A batch of controllers on one plant integrates state-major: the loop carries (n_states, B).
+    assert (6, 4) in _scan_carries(jax.make_jaxpr(batched)(ctrls))
+    assert (4, 6) not in _scan_carries(jax.make_jaxpr(batched)(ctrls))
+    _close(batched(ctrls), _looped(model, ctrls, axes, y_ref, **kw).x[:, -1])
+
+    # Derivatives take the plain loop: the gradient of the batch equals each trajectory's own.
+    def batch_cost(lam):
+        return jnp.sum(batched(ctrls.replace(gains=jf.SMCGains(lam, ctrls.gains.k, ctrls.gains.eps)))[:, 0] ** 2)
+
+    def one_cost(lam_j, j):
+        c = jax.tree_util.tree_map(lambda g: g[j], ctrls.gains)
+        return jnp.sum(final(ctrls.replace(gains=jf.SMCGains(lam_j, c.k, c.eps)))[0] ** 2)
+
+    lam = ctrls.gains.lam
+    g = jax.jit(jax.grad(batch_cost))(lam)
+    want = jnp.stack([jax.grad(one_cost)(lam[j], j) for j in range(4)])
+    assert float(jnp.min(jnp.abs(want))) > 0
+    _close(g, want, rtol=1e-10)
+    _close(jax.jit(jax.jacfwd(batch_cost))(lam), want, rtol=1e-10)
+    _close(jax.vmap(jax.grad(one_cost))(lam, jnp.arange(4)), want, rtol=1e-10)
+
+    # A batch of plants keeps the plain vmap (each trajectory's own matrices): (B, n_states).
+    params = jf.LinkParams.paper()
+    plants = jax.vmap(jf.build_model)(
+        jax.tree_util.tree_map(lambda *a: jnp.stack(a), params, params.replace(E=params.E * 1.05))
+    )
+    ctrl = jax.tree_util.tree_map(lambda g: g[0], ctrls.gains)
+    one = ctrls.replace(gains=ctrl)
+    on_plants = jax.vmap(lambda p: jf.simulate(p, one, y_ref, **kw).x[-1])
+    assert (2, 6) in _scan_carries(jax.make_jaxpr(on_plants)(plants))
+    looped = jnp.stack(
+        [jf.simulate(jf.build_model(p), one, y_ref, **kw).x[-1] for p in (params, params.replace(E=params.E * 1.05))]
+    )
+    _close(on_plants(plants), looped)
 
 
 SHARDED = """
