@@ -64,8 +64,12 @@ def _scan_carries(jaxpr):
     shapes = []
     for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
         if eqn.primitive.name == "scan":
-            n_c, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
-            shapes += [tuple(v.aval.shape) for v in eqn.invars[n_c : n_c + n_carry]]
+            if "num_consts" in eqn.params:  # jax 0.10
+                n_c, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
+                carry = eqn.invars[n_c : n_c + n_carry]
+            else:  # jax 0.12: the inputs as a flat tree of (constants, carry, scanned inputs)
+                _, carry, _ = eqn.params["ft_in"].update(eqn.invars).unpack()
+            shapes += [tuple(v.aval.shape) for v in carry]
         for sub in jax.extend.core.jaxprs_in_params(eqn.params):
             shapes += _scan_carries(sub)
     return shapes
