@@ -285,7 +285,7 @@ def _vmap_aware(n_steps: int, record: Recorder, unroll: int):
     limits, dt, the disturbance and the noise shared), the batch takes ``simulate_batch``'s loop:
     the states as one (n_states, B) array, each stage's products over contiguous rows, where a
     plain ``vmap`` carries (B, n_states) and transposes the controller's products back and forth
-    (README, "Speed on the CPU"). Any other batch takes the plain ``vmap``. Derivatives are the
+    (README, "Batches of controllers"). Any other batch takes the plain ``vmap``. Derivatives are the
     plain loop's (a ``custom_jvp`` whose rule is ``jax.jvp`` of it), so ``grad``, ``jacfwd``
     and their ``vmap`` are what they were; only the value of a ``vmap`` changes its loop."""
 
