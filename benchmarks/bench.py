@@ -1087,11 +1087,13 @@ def row_monte_carlo(sizes: Sizes) -> dict[str, Any]:
 
 
 def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
-    """Row 5: ``jaxflex tune`` end to end, as a user runs it (a fresh process, one run).
+    """Row 5: ``jaxflex tune`` end to end, as a user runs it: a fresh process with an empty
+    compile cache of its own (``JAXFLEX_CACHE_DIR``: the user's cache neither helps nor grows),
+    then a second process of the same job that loads the compiled programs from it.
 
     The wall time includes the interpreter start, the imports, the compilations, the
     iterations, the re-simulation of the initial and tuned gains and the plots. Iterations,
-    simulations and the costs come from the run's ``summary.json`` and ``history.json``.
+    simulations and the costs come from the first run's ``summary.json`` and ``history.json``.
     """
     import json
     import tempfile
@@ -1106,15 +1108,20 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
             cmd += ["--config", str(config)]
         if sizes.tune_iterations is not None:
             cmd += ["--iterations", str(sizes.tune_iterations)]
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            raise RuntimeError(
-                f"bench: {' '.join(cmd[2:])} failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}"
-            )
-        summary = json.loads((pathlib.Path(tmp) / "summary.json").read_text())
-        history = json.loads((pathlib.Path(tmp) / "history.json").read_text())
+        env = {**os.environ, "JAXFLEX_CACHE_DIR": str(pathlib.Path(tmp) / "xla-cache")}
+        walls = []
+        for _ in range(2):  # the first run fills the cache, the second loads from it
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            walls.append(time.perf_counter() - t0)
+            if proc.returncode != 0:
+                raise RuntimeError(
+                    f"bench: {' '.join(cmd[2:])} failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}"
+                )
+            if len(walls) == 1:
+                summary = json.loads((pathlib.Path(tmp) / "summary.json").read_text())
+                history = json.loads((pathlib.Path(tmp) / "history.json").read_text())
+        wall, wall_cached = walls
     costs = [float(r["cost"]) for r in history["history"]]
     shown = ["jaxflex", *cmd[3:]]
     shown[shown.index("--out") + 1] = "DIR"
@@ -1126,6 +1133,7 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
         "t_final": summary["t_final"],
         "dt": summary["dt"],
         "wall_s": wall,
+        "wall_cached_s": wall_cached,
         "tune_reported_wall_s": float(summary["wall_time_s"]),
         "iterations": iterations,
         "simulations": int(history["n_simulations"]),
@@ -1473,7 +1481,8 @@ def format_table(results: dict[str, Any]) -> str:
     if "tune" in rows:
         r = rows["tune"]
         lines.append(
-            f"5    {r['command']}: {_fmt_time(r['wall_s'])} wall, {r['iterations']} iterations, "
+            f"5    {r['command']}: {_fmt_time(r['wall_s'])} wall (empty compile cache; from the cache "
+            f"{_fmt_time(r['wall_cached_s']) if 'wall_cached_s' in r else '-'}), {r['iterations']} iterations, "
             f"{r['simulations']} simulations ({_fmt_time(r['per_iteration_s'])} per iteration), "
             f"cost {r['initial_cost']:.4g} -> {r['best_cost']:.4g}"
         )

@@ -426,13 +426,18 @@ def test_baselines_agree_with_jaxflex(tmp_path):
     assert json.loads((tmp_path / "bench.json").read_text())["baselines"] is True
 
 
-def test_tune_row_runs_the_command(tmp_path):
-    row = bench.row_tune(TINY, tmp_path)
+def test_tune_row_runs_the_command(tmp_path, monkeypatch):
+    user_cache = tmp_path / "user-cache"
+    monkeypatch.setenv("JAXFLEX_CACHE_DIR", str(user_cache))
+    work = tmp_path / "work"
+    row = bench.row_tune(TINY, work)
     assert row["iterations"] == TINY.tune_iterations
     assert row["simulations"] >= row["iterations"]
     assert row["t_final"] == TINY.tune_t_final
     assert row["command"].startswith("jaxflex tune")
-    assert not list(tmp_path.iterdir())  # the run's folder is removed afterwards
+    assert row["wall_cached_s"] > 0  # a second run, from the cache the first one filled
+    assert not user_cache.exists()  # a cache of its own: the user's is neither read nor written
+    assert not list(work.iterdir())  # the run's folder (and its cache) is removed afterwards
 
 
 # --------------------------------------------------------------------------------------
