@@ -181,6 +181,35 @@ def test_vmap_of_simulate_runs_state_major_with_the_plain_derivatives(setup):
     _close(on_plants(plants), looped)
 
 
+def test_vmap_of_simulate_composes_with_every_transformation(setup):
+    model, ctrls, _ = setup
+    ctrl = ctrls.replace(gains=jax.tree_util.tree_map(lambda g: g[0], ctrls.gains))
+    y_ref = jnp.array([L * np.pi / 4, 0.0, 0.0])
+    kw = dict(t_final=0.05, dt=1e-4, save_every=100)
+
+    def final(lam, x0=None, noise=None):
+        c = ctrl.replace(gains=jf.SMCGains(lam, ctrl.gains.k, ctrl.gains.eps))
+        return jf.simulate(model, c, y_ref, x0=x0, noise=noise, **kw).x[-1]
+
+    lams = jnp.array([1.0, 1.3, 0.8])[:, None] * ctrl.gains.lam[None, :]
+    one = jnp.stack([final(lam) for lam in lams])
+    _close(jax.vmap(jax.vmap(final))(jnp.stack([lams, lams])), jnp.stack([one, one]))  # nested
+    x0s = jnp.zeros((3, 6)).at[:, 1].set(jnp.array([0.0, 1e-4, -1e-4]))
+    _close(jax.vmap(lambda z: final(lams[0], z))(x0s), jnp.stack([final(lams[0], z) for z in x0s]))
+    noise = lambda k: jf.SensorNoise.create(k, jnp.full(6, 1e-6))  # noqa: E731 (batched noise: the plain vmap)
+    keys = jax.random.split(jax.random.key(0), 3)
+    _close(
+        jax.vmap(lambda k: final(lams[0], None, noise(k)))(keys),
+        jnp.stack([final(lams[0], None, noise(k)) for k in keys]),
+    )
+    cost = lambda lam: jnp.sum(final(lam) ** 2)  # noqa: E731
+    values, _ = jax.linearize(jax.vmap(final), lams)
+    _close(values, one)
+    hessian = jax.hessian(cost)(lams[1])
+    assert float(jnp.max(jnp.abs(hessian))) > 0
+    _close(jax.vmap(jax.hessian(cost))(lams)[1], hessian)
+
+
 SHARDED = """
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
