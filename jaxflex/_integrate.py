@@ -319,7 +319,7 @@ def _vmap_aware(n_steps: int, record: Recorder, unroll: int):
             out = jax.vmap(plain, in_axes=(axes,), axis_size=axis_size)(args)
         else:
             plant, controller, reference, x0, *rest = args
-            batch = _Batch(axis_size, c_b, r_b, bool(x0_b and x0_b[0]))
+            batch = _Batch(axis_size, c_b, r_b, x0_b[0])  # x0: one leaf
             out = _run(plant, controller, reference, x0, *rest, None, n_steps=n_steps, record=record,
                        unroll=unroll, batch=batch)  # fmt: skip
         return out, jax.tree_util.tree_map(lambda _: True, out)

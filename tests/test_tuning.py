@@ -483,6 +483,14 @@ def test_eager_evaluation_is_one_compiled_program_with_the_traced_numbers(proble
         assert float(ev.metrics.settle_time_s) == pytest.approx(float(want.metrics.settle_time_s), rel=1e-12)
     assert compiled_evaluation(problem) is compiled
     assert compiled._cache_size() - before <= 1  # two controllers, one program
+    # Differentiated op by op (jax.grad, no jit), a tuned reference keeps its traced slew.
+    refs = Space.build(problem, ["reference.y"])
+
+    def cost(theta):
+        ctrl, ref = refs.unflatten(theta)
+        return tuning.evaluate(problem, ctrl, None, ref).cost
+
+    np.testing.assert_allclose(jax.grad(cost)(refs.initial()), jax.jit(jax.grad(cost))(refs.initial()), rtol=1e-10)
     # Over a batch of plants: the eager call equals the one traced under the caller's jit.
     params = jf.LinkParams.paper()
     plants = jax.vmap(jf.build_model)(

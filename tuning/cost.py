@@ -257,8 +257,8 @@ def evaluate(
     traj = simulate_response(problem, controller, plant, reference)  # outside a trace: eager checks, the jitted loop
     if _tracing():
         return evaluate_trajectory(problem, traj, reference)
-    slew = fixed_slew(problem, reference)
-    return compiled_evaluation(problem)(traj, float(jf.slew(traj)) if slew is None else slew)
+    slew = fixed_slew(problem, reference)  # None for a traced reference (jax.grad op by op): its traced slew
+    return compiled_evaluation(problem)(traj, jf.slew(traj) if slew is None else slew)
 
 
 _COMPILED: list[tuple[TuningProblem, Any, Any]] = []

@@ -40,7 +40,7 @@ import numpy as np
 import jaxflex as jf
 
 from .checkpoint import Checkpointer, fingerprint
-from .cost import RISKS, Evaluation, compiled_evaluation, fixed_slew, simulate_response
+from .cost import RISKS, Evaluation, evaluate
 from .gradient import check_gradient
 from .problem import TuningProblem
 from .space import Space, as_controller, gain_space, smc_gains
@@ -127,10 +127,8 @@ def summarize(
     ``feasible``.
     """
     controller = as_controller(problem, controller)
-    traj = simulate_response(problem, controller, plant, reference)  # eager checks, the jitted loop
-    slew = fixed_slew(problem, reference)
-    slew = float(jf.slew(traj)) if slew is None else slew
-    ev: Evaluation = jax.device_get(compiled_evaluation(problem)(traj, slew))
+    # Eager: the simulation's checks, the jitted loop, then the cost and metrics as one program.
+    ev: Evaluation = jax.device_get(evaluate(problem, controller, plant, reference))
     m = ev.metrics
     settle = float(m.settle_time_s)
     slew_t = float(m.slew_time_s)
