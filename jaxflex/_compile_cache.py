@@ -12,8 +12,10 @@ part of what it measures):
   ``~/.cache/jaxflex/xla``); set it to an empty string to keep the cache off;
 * a cache folder the user gave JAX (``JAX_COMPILATION_CACHE_DIR`` or ``jax_compilation_cache_dir``)
   is left as it is;
-* programs that compile in under ``MIN_COMPILE_S`` are not stored (the many small ones cost
-  more to look up than to compile).
+* every program is stored, however fast it compiled (``MIN_COMPILE_S`` = 0): a command's many
+  small programs (eager operations, the summaries' and plots' steps) load faster than they
+  compile, e.g. ``jaxflex tune`` from the cache 8.6 -> 7.3 s and ``jaxflex simulate`` 7.5 -> 5.2 s
+  on the 2-core benchmark machine against a 0.1 s threshold (README, "Compiled programs on disk").
 
 The folder is kept under ``MAX_BYTES`` (``JAXFLEX_CACHE_MAX_MB`` sets another size in MiB): when a
 command starts with more in it, the programs written longest ago are deleted until it fits (JAX's own
@@ -31,8 +33,8 @@ import pathlib
 from collections.abc import Mapping
 
 ENV = "JAXFLEX_CACHE_DIR"
-MIN_COMPILE_S = 0.1
-"""Programs compiled faster than this [s] are not written to the cache."""
+MIN_COMPILE_S = 0.0
+"""Programs compiled faster than this [s] are not written to the cache (0: every program is)."""
 MAX_ENV = "JAXFLEX_CACHE_MAX_MB"
 MAX_BYTES = 256 * 2**20
 """Default bound on the cache folder [bytes] (a job's programs take a few hundred kB)."""

@@ -126,9 +126,10 @@ def test_commands_keep_compiled_programs_in_the_cache_folder(tmp_path):
     entries = sorted(p.name for p in folder.iterdir())
     assert entries, "no compiled program was written"
     assert _model_json({"XDG_CACHE_HOME": str(xdg)}) == first
-    # The same programs under the same keys (a program compiled in about MIN_COMPILE_S may be written
-    # by one run and not the other: it was fast enough only once).
-    assert set(entries) <= {p.name for p in folder.iterdir()}
+    # Every program is stored, so the second run finds all of its programs under the same keys and
+    # writes none.
+    assert _compile_cache.MIN_COMPILE_S == 0.0
+    assert entries == sorted(p.name for p in folder.iterdir())
     entries = sorted(p.name for p in folder.iterdir())
     # Over its bound the folder loses the programs written longest ago, at the next command's start.
     size = sum(p.stat().st_size for p in folder.iterdir())
