@@ -242,6 +242,16 @@ def test_the_intact_checkpoint_still_resumes(capsys, tune_dir, tmp_path):
     assert rc == 0, err
 
 
+def test_tune_eps_on_a_slew_job_says_it_changes_nothing(capsys, tune_dir, tmp_path):
+    # The slew structures' spaces tune k/eps already; the flag (for the paper's job) was accepted silently.
+    out = tmp_path / "out"
+    rc, text, err = _run(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--quiet", "--tune-eps"])
+    assert rc == 0, err
+    assert "note: --tune-eps changes nothing here: the collocated controller's space on a quintic reference" in text
+    tuned = json.loads((out / "summary.json").read_text())["tuned"]
+    assert tuned == json.loads((tune_dir / "out" / "summary.json").read_text())["tuned"]
+
+
 @pytest.mark.parametrize("command", ["tune", "sweep", "montecarlo"])
 def test_a_config_that_is_not_utf8_is_named(capsys, tmp_path, command):
     cfg = tmp_path / "latin1.toml"
