@@ -190,8 +190,10 @@ def _run_tune(args: argparse.Namespace) -> int:
         for key in ("lam_bounds", "k_span", "tune_eps"):  # the structure's space sets them (switching rates tuned)
             kwargs.pop(key, None)
         if args.tune_eps:
-            print(f"jaxflex tune: note: --tune-eps changes nothing here: the {structure} controller's space on a "
-                  f"{reference} reference tunes its switching rates k/eps already (the flag is for the paper's job)")  # fmt: skip
+            print(
+                f"jaxflex tune: note: --tune-eps changes nothing here: the {structure} controller's space on a "
+                f"{reference} reference tunes its switching rates k/eps already (the flag is for the paper's job)"
+            )
     kwargs["space"] = None if paper else structure_space(problem, tune_eps=True)
     job = {"structure": structure, "reference": reference, "paper_job": paper}
     if args.robust is not None:
