@@ -1093,7 +1093,9 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
 
     The wall time includes the interpreter start, the imports, the compilations, the
     iterations, the re-simulation of the initial and tuned gains and the plots. Iterations,
-    simulations and the costs come from the first run's ``summary.json`` and ``history.json``.
+    simulations and the costs come from the first run's ``summary.json`` and ``history.json``;
+    where each run's time went, from their ``summary.json``'s ``timing_s`` (the rest of the
+    wall time is the interpreter's start and the imports).
     """
     import json
     import tempfile
@@ -1109,7 +1111,7 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
         if sizes.tune_iterations is not None:
             cmd += ["--iterations", str(sizes.tune_iterations)]
         env = {**os.environ, "JAXFLEX_CACHE_DIR": str(pathlib.Path(tmp) / "xla-cache")}
-        walls = []
+        walls, timings = [], []
         for _ in range(2):  # the first run fills the cache, the second loads from it
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -1118,6 +1120,7 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
                 raise RuntimeError(
                     f"bench: {' '.join(cmd[2:])} failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}"
                 )
+            timings.append(json.loads((pathlib.Path(tmp) / "summary.json").read_text())["timing_s"])
             if len(walls) == 1:
                 summary = json.loads((pathlib.Path(tmp) / "summary.json").read_text())
                 history = json.loads((pathlib.Path(tmp) / "history.json").read_text())
@@ -1142,7 +1145,10 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
         "stopped": history["stopped"],
         "initial_cost": costs[0] if costs else None,
         "best_cost": min(costs) if costs else None,
-        "per_iteration_s": wall / max(iterations, 1),
+        # The steps after the first, in the run from the cache (compilation is in the first step).
+        "per_iteration_s": timings[1]["steps"] / max(timings[1]["n_steps"] - 1, 1),
+        "timing_s": timings[0],
+        "timing_cached_s": timings[1],
     }
 
 
@@ -1486,6 +1492,18 @@ def format_table(results: dict[str, Any]) -> str:
             f"{r['simulations']} simulations ({_fmt_time(r['per_iteration_s'])} per iteration), "
             f"cost {r['initial_cost']:.4g} -> {r['best_cost']:.4g}"
         )
+        for label, key, wall in (
+            ("empty cache", "timing_s", "wall_s"),
+            ("from the cache", "timing_cached_s", "wall_cached_s"),
+        ):
+            if key in r:
+                t = r[key]
+                rest = r[wall] - sum(v for k, v in t.items() if k != "n_steps")
+                lines.append(
+                    f"       {label}: start and imports {_fmt_time(rest)}, setup {_fmt_time(t['setup'])}, first step "
+                    f"{_fmt_time(t['first_step'])}, {t['n_steps'] - 1} more steps {_fmt_time(t['steps'])}, summaries "
+                    f"{_fmt_time(t['summaries'])}, plots and files {_fmt_time(t['outputs'])}"
+                )
     if "precision" in rows:
         from benchmarks import work_precision
 

@@ -436,6 +436,12 @@ def test_tune_row_runs_the_command(tmp_path, monkeypatch):
     assert row["t_final"] == TINY.tune_t_final
     assert row["command"].startswith("jaxflex tune")
     assert row["wall_cached_s"] > 0  # a second run, from the cache the first one filled
+    # Where each run's time went: the tuner's steps and the command's parts, within the wall time.
+    for key, wall in (("timing_s", "wall_s"), ("timing_cached_s", "wall_cached_s")):
+        t = row[key]
+        assert t["n_steps"] == TINY.tune_iterations and t["first_step"] > 0
+        assert 0 < sum(v for k, v in t.items() if k != "n_steps") < row[wall]
+    assert row["per_iteration_s"] == row["timing_cached_s"]["steps"] / max(TINY.tune_iterations - 1, 1)
     assert not user_cache.exists()  # a cache of its own: the user's is neither read nor written
     assert not list(work.iterdir())  # the run's folder (and its cache) is removed afterwards
 

@@ -248,6 +248,14 @@ def _run_tune(args: argparse.Namespace) -> int:
         "reference_tuned": reference_report(result.reference),
         # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
         "wall_time_s": t_setup + s["wall_time_s"] + (time.perf_counter() - t_after),
+        # This session's share of it [s]: the job's setup (model build, problem), the tuner's first
+        # step (its compilation included) and its later steps, the summaries' re-simulations, then
+        # the plots and files (the interpreter's start and the imports come before all of these).
+        "timing_s": {
+            "setup": t_setup + result.timing_s["prepare"],
+            **{k: result.timing_s[k] for k in ("first_step", "steps", "n_steps", "summaries")},
+            "outputs": time.perf_counter() - t_after,
+        },
     }
     jf.io.atomic_write_json(out / "summary.json", summary)
     print(

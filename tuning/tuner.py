@@ -66,6 +66,11 @@ class TuneResult:
         stopped: why the loop ended (``"iterations"``, ``"rejections"``).
         state: the final ``TunerState``.
         gradient: how the steps differentiated the cost (``"forward"`` or ``"reverse"``).
+        timing_s: where this session's wall time went [s]: ``"prepare"`` (checks and set-up),
+            ``"first_step"`` (the first step: its tracing and compilation, or loading from the
+            compile cache, and one run), ``"steps"`` (the later steps with their checkpoints;
+            ``"n_steps"`` steps in all, rejected ones included), ``"summaries"`` (re-simulating
+            the initial and tuned points) and ``"total"``.
     """
 
     controller: Any
@@ -81,6 +86,7 @@ class TuneResult:
     stopped: str
     state: TunerState | None = None
     gradient: str = "reverse"
+    timing_s: dict = dataclasses.field(default_factory=dict)
 
     @property
     def gains(self) -> jf.SMCGains | None:
@@ -224,6 +230,7 @@ def _run(
     progress: bool,
     callback: Callable[[dict], None] | None,
     t_start: float,
+    timing: dict,
 ) -> tuple[TunerState, str]:
     """Step until ``iterations`` accepted steps or too many rejections; checkpoint on the way and on Ctrl-C."""
 
@@ -231,6 +238,9 @@ def _run(
         if checkpointer is not None:
             checkpointer.write(st, time.perf_counter() - t_start)
 
+    t_loop = time.perf_counter()
+    timing["prepare"] = t_loop - t_start
+    timing["first_step"], timing["n_steps"] = 0.0, 0
     bar = jf.io.Progress(iterations, "tune") if progress else None
     if bar is not None and state.iteration:
         bar.update(state.iteration)
@@ -238,6 +248,10 @@ def _run(
     try:
         while state.iteration < iterations:
             out = stepper.step(state.theta, state.opt_state, state.step_scale)
+            if timing["n_steps"] == 0:
+                jax.block_until_ready(out.theta)
+                timing["first_step"] = time.perf_counter() - t_loop
+            timing["n_steps"] += 1
             try:
                 state, rec, stop = advance(state, out, stepper.space, max_retries=max_retries)
             except NonFiniteStart as exc:
@@ -261,6 +275,7 @@ def _run(
     if bar is not None:
         bar.close()
     save(state)
+    timing["steps"] = time.perf_counter() - t_loop - timing["first_step"]
     return state, stopped
 
 
@@ -356,19 +371,23 @@ def tune(
     state = init_state(stepper)
     if resume:
         state = checkpointer.read(state)
+    timing: dict = {}
     state, stopped = _run(
         stepper, state, iterations=iterations, max_retries=max_retries, checkpointer=checkpointer,
-        checkpoint_every=checkpoint_every, progress=progress, callback=callback, t_start=t_start,
+        checkpoint_every=checkpoint_every, progress=progress, callback=callback, t_start=t_start, timing=timing,
     )  # fmt: skip
     if state.best_theta is None:
         raise ValueError("the tuner evaluated no point (iterations = 0 and no checkpoint)")
     controller, reference = space.unflatten(state.best_theta)
+    t_summaries = time.perf_counter()
     summary = {
         "initial": summarize(problem, initial_controller, reference=initial_reference),
         "tuned": summarize(problem, controller, reference=reference),
         "iterations": state.iteration,
-        "wall_time_s": state.wall_time_s + time.perf_counter() - t_start,
     }
+    timing["summaries"] = time.perf_counter() - t_summaries
+    timing["total"] = time.perf_counter() - t_start
+    summary["wall_time_s"] = state.wall_time_s + timing["total"]
     return TuneResult(
         controller=controller,
         reference=reference,
@@ -383,4 +402,5 @@ def tune(
         stopped=stopped,
         state=state,
         gradient=stepper.gradient,
+        timing_s=timing,
     )
