@@ -252,6 +252,22 @@ def test_tune_eps_on_a_slew_job_says_it_changes_nothing(capsys, tune_dir, tmp_pa
     assert tuned == json.loads((tune_dir / "out" / "summary.json").read_text())["tuned"]
 
 
+def test_tune_names_the_parameters_that_end_on_a_bound(capsys, tmp_path):
+    # A search space bound that stops the search is named on screen and in summary.json: here a
+    # tuner.lam_max that cuts the paper job's lambda off below its start's, so every lambda sits on it.
+    cfg = tmp_path / "bounded.toml"
+    cfg.write_text("[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.05\ndt = 1e-3\n"
+                   "[tuner]\niterations = 1\nlam_max = 0.5\n[initial]\nlam = [0.5, 0.5, 0.5]\n")  # fmt: skip
+    rc, text, err = _run(capsys, ["tune", "--config", cfg, "--out", tmp_path / "o", "--quiet"])
+    assert rc == 0, err
+    at = json.loads((tmp_path / "o" / "summary.json").read_text())["at_bounds"]
+    upper = [e["name"] for e in at if e["side"] == "upper"]
+    assert upper == ["log_lam_theta", "log_lam_a1", "log_lam_a2"]
+    for e in at:
+        line = f"note: the tuned {e['name']} = {e['value']:.4g} is at its {e['side']} bound {e['bound']:.4g}"
+        assert line in text
+
+
 @pytest.mark.parametrize("command", ["tune", "sweep", "montecarlo"])
 def test_a_config_that_is_not_utf8_is_named(capsys, tmp_path, command):
     cfg = tmp_path / "latin1.toml"

@@ -133,6 +133,16 @@ def test_space_selects_any_leaf_with_masks_ties_and_bounds(problem):
     ctrl0, ref0 = space.unflatten(space.initial())
     np.testing.assert_allclose(ctrl0.gains.lam, problem.controller.gains.lam, rtol=1e-15)
     np.testing.assert_array_equal(ref0.y, problem.reference.y)
+    # Which parameters sit on a bound: within rtol of the span (of 1 where the range is half-open).
+    span = math.log(20.0)
+    on = space.at_bounds(jnp.array([0.0, span * (1 - 5e-4), 1e-3, -2e-3]))
+    assert [(e["name"], e["side"]) for e in on] == [("log_lam_theta", "lower"), ("log_lam_a2", "upper")]
+    assert on[1]["value"] == pytest.approx(span * (1 - 5e-4)) and on[1]["bound"] == pytest.approx(span)
+    np.testing.assert_allclose(on[1]["natural"], [20.0 ** (1 - 5e-4), 20.0], rtol=1e-14)
+    assert space.at_bounds(jnp.array([1e-2, span * (1 - 2e-3), 1e-3, -2e-3])) == []
+    assert space.at_bounds(jnp.array([1e-2, 1.0, 1e9, -1e9])) == []  # infinite bounds are never reached
+    with pytest.raises(ValueError, match=r"at_bounds: theta must have shape \(4,\), got \(3,\)"):
+        space.at_bounds(jnp.zeros(3))
     # A tuned reference is differentiated through the whole cost (its slew traced).
     refs = Space.build(problem, ["reference.y"])
     assert refs.names() == ["y_theta", "y_a1", "y_a2"]

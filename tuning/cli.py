@@ -93,6 +93,16 @@ def _history_record(result, s: dict) -> dict:
     }
 
 
+def _print_at_bounds(at_bounds: list[dict], which: str = "") -> None:
+    """One note per tuned parameter that ended on a bound of the search space."""
+    for e in at_bounds:
+        natural = f" (e^: {e['natural'][0]:.4g} against {e['natural'][1]:.4g})" if "natural" in e else ""
+        print(
+            f"note: the {which}tuned {e['name']} = {e['value']:.4g} is at its {e['side']} bound {e['bound']:.4g}"
+            f"{natural}: the search could go no further that way (history.json has the bounds)"
+        )
+
+
 def _check_robust_args(args: argparse.Namespace) -> None:
     """Refuse robust-tuning options that make no sense, before any computation."""
     robust_only = {"--risk": args.risk, "--cvar-alpha": args.cvar_alpha, "--holdout": args.holdout,
@@ -226,6 +236,7 @@ def _run_tune(args: argparse.Namespace) -> int:
         print("warning: the tuned slew does not settle within the horizon")
     elif not paper and s["tuned"]["slew_time_s"] is None:
         print("warning: the tuned slew is not done within the horizon (joint within 1 % and |tip| < 0.1 mm)")
+    _print_at_bounds(result.at_bounds())
     columns = {
         start: (result.initial_controller, result.initial_reference),
         "tuned": (result.controller, result.reference),
@@ -246,6 +257,7 @@ def _run_tune(args: argparse.Namespace) -> int:
         **_summary_header(problem, s["initial"], s["tuned"], s["iterations"]),
         **job,
         "reference_tuned": reference_report(result.reference),
+        "at_bounds": result.at_bounds(),
         # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
         "wall_time_s": t_setup + s["wall_time_s"] + (time.perf_counter() - t_after),
         # This session's share of it [s]: the job's setup (model build, problem), the tuner's first
@@ -335,6 +347,7 @@ def _run_robust(
         f"closed-loop simulations: nominal {nominal.n_simulations}, robust {result.n_simulations} "
         f"(x {args.robust} plants), rejected steps: {nominal.n_rejected} / {result.n_rejected}"
     )
+    _print_at_bounds(result.at_bounds(), "robust-tuned ")
     plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
     jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})
@@ -343,6 +356,7 @@ def _run_robust(
         **_summary_header(problem, sn["initial"], s["tuned"], s["iterations"]),
         **(job or {}),
         "reference_tuned": reference_report(result.reference),
+        "at_bounds": result.at_bounds(),
         "nominal_tuned": _keys(sn["tuned"]),
         "robust": {
             "n_train": args.robust,

@@ -97,6 +97,13 @@ class TuneResult:
     def initial_gains(self) -> jf.SMCGains | None:
         return smc_gains(self.initial_controller)
 
+    def at_bounds(self, rtol: float = 1e-3) -> list[dict]:
+        """The tuned point's parameters that sit on a bound of the search space
+        (``Space.at_bounds``): the cost may go lower beyond them, if the bound allows."""
+        if self.state is None or self.state.best_theta is None:
+            return []
+        return self.space.at_bounds(self.state.best_theta, rtol)
+
 
 def gains_dict(gains: jf.SMCGains) -> dict[str, list[float]]:
     """``{"lam": [...], "k": [...], "eps": [...]}`` as Python floats."""
