@@ -647,6 +647,10 @@ def test_cli_tune_robust_reports_held_out_pass_rates(tmp_path, capsys):
     assert summary["robust"]["n_train"] == 4 and summary["robust"]["seed"] == 3
     assert summary["robust"]["risk"] == "cvar" and summary["robust"]["cvar_alpha"] == 0.5
     assert summary["robust"]["saturate"] is True
+    for run in ("tune", "nominal_tune"):  # each tuner run's split, within its wall time
+        timing = summary["robust"][f"{run}_timing_s"]
+        assert timing["n_steps"] == 2 and timing["first_step"] > 0 and timing["steps"] > 0
+        assert timing["total"] <= summary["robust"][f"{run}_wall_time_s"]
     unc = summary["robust"]["uncertainty"]
     assert unc["preset"] == "structural" and unc["patch_shift_m"] == 0.0
     assert set(unc["relative"]) == {"E", "rho", "J_m", "B_m", "xi", "d31"} and unc["relative"]["d31"] == 0.02

@@ -374,6 +374,9 @@ def _run_robust(
             "final_training_cost": result.history[-1]["cost"] if result.history else None,
             "tune_wall_time_s": t_after - t_rob,
             "nominal_tune_wall_time_s": t_rob - t_nom,
+            # The two tuner runs' own split (TuneResult.timing_s): first step, later steps, summaries.
+            "tune_timing_s": result.timing_s,
+            "nominal_tune_timing_s": nominal.timing_s,
         },
         "holdout": holdout,
         "holdout_pass_rate": {name: holdout[name]["pass_rate"] for name in names},
