@@ -18,9 +18,12 @@ part of what it measures):
   on the 2-core benchmark machine against a 0.1 s threshold (README, "Compiled programs on disk").
 
 The folder is kept under ``MAX_BYTES`` (``JAXFLEX_CACHE_MAX_MB`` sets another size in MiB): when a
-command starts with more in it, the programs written longest ago are deleted until it fits (JAX's own
+command starts with more in it, the programs used longest ago are deleted until it fits (JAX's own
 bound, ``jax_compilation_cache_max_size``, needs the ``filelock`` package, which jaxflex does not
-depend on). A deleted program that is still in use is compiled once more and written again.
+depend on). A program's last use is the later of its file's modification and access times: loading
+a program reads its file, which the usual ``relatime`` mount records at least once a day (on a
+``noatime`` mount the access time stays put and the order is by writing). A deleted program that
+is still in use is compiled once more and written again.
 
 A folder that cannot be created leaves the cache off: it only saves time. Delete the folder to
 clear the cache.
@@ -98,15 +101,16 @@ def max_bytes(environ: Mapping[str, str] | None = None) -> int:
 
 
 def prune(folder: pathlib.Path, limit: int) -> list[pathlib.Path]:
-    """Delete the files of ``folder`` written longest ago until the rest take at most ``limit``
-    bytes; returns the deleted paths. A file another process deletes or replaces meanwhile is
-    skipped (a cache only loses a program, which is then compiled again)."""
+    """Delete the files of ``folder`` used longest ago (the later of their modification and access
+    times) until the rest take at most ``limit`` bytes; returns the deleted paths. A file another
+    process deletes or replaces meanwhile is skipped (a cache only loses a program, which is then
+    compiled again)."""
     files = []
     for entry in os.scandir(folder):
         try:
             if entry.is_file(follow_symlinks=False):
                 st = entry.stat(follow_symlinks=False)
-                files.append((st.st_mtime, entry.name, st.st_size))
+                files.append((max(st.st_mtime, st.st_atime), entry.name, st.st_size))
         except OSError:
             continue
     total = sum(size for _, _, size in files)

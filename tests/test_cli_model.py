@@ -92,6 +92,14 @@ def test_the_cache_folder_is_pruned_oldest_first_to_its_bound(tmp_path, monkeypa
     assert _compile_cache.prune(tmp_path, 350) == [tmp_path / "p0", tmp_path / "p1"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p2", "p3"]
     assert _compile_cache.prune(tmp_path, 0) == [tmp_path / "p2", tmp_path / "p3"]
+    # Used longest ago goes first: a program written early but loaded since (its access time) stays.
+    for i, (atime, mtime) in enumerate(((5e9, 1e9), (2e9, 2e9), (1e9, 3e9))):
+        path = tmp_path / f"q{i}"
+        path.write_bytes(b"x" * 100)
+        os.utime(path, (atime, mtime))
+    assert _compile_cache.prune(tmp_path, 100) == [tmp_path / "q1", tmp_path / "q2"]
+    assert [p.name for p in tmp_path.iterdir()] == ["q0"]
+    (tmp_path / "q0").unlink()
     assert _compile_cache.max_bytes({}) == _compile_cache.MAX_BYTES
     assert _compile_cache.max_bytes({"JAXFLEX_CACHE_MAX_MB": "1.5"}) == 3 * 2**19
     for bad in ("-1", "nan", "lots"):
