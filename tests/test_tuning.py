@@ -601,13 +601,14 @@ def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
     assert "paper gains" in text and "tuned" in text and "peak PZT 2" in text and "compilations of the step: 1" in text
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"initial", "tuned", "dt", "t_final", "switching", "u_limit_V", "iterations", "wall_time_s",
-                            "structure", "reference", "paper_job", "reference_tuned", "timing_s"}  # fmt: skip
+                            "structure", "reference", "paper_job", "reference_tuned", "timing_s", "at_bounds"}  # fmt: skip
     # Where the wall time went: three steps (no rejection), parts that add up to no more than the whole.
     timing = summary["timing_s"]
     assert set(timing) == {"setup", "first_step", "steps", "n_steps", "summaries", "outputs"}
     assert timing["n_steps"] == 3 and all(timing[k] > 0 for k in timing)
     parts = sum(v for k, v in timing.items() if k != "n_steps")
     assert parts <= summary["wall_time_s"] <= parts + 0.05
+    assert isinstance(summary["at_bounds"], list)  # which entries: tests/test_reliability_cli.py
     assert (summary["structure"], summary["reference"], summary["paper_job"]) == ("decoupled", "step", True)
     for key in ("initial", "tuned"):
         assert set(summary[key]) == {"gains", "peak_voltage_V", "settle_time_s", "slew_time_s", "max_tip_m",
