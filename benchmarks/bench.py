@@ -1145,8 +1145,9 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
         "stopped": history["stopped"],
         "initial_cost": costs[0] if costs else None,
         "best_cost": min(costs) if costs else None,
-        # The steps after the first, in the run from the cache (compilation is in the first step).
-        "per_iteration_s": timings[1]["steps"] / max(timings[1]["n_steps"] - 1, 1),
+        # The steps after the first (rejected ones and checkpoint writes included), in the run from
+        # the cache (compilation is in the first step); None with fewer than two steps.
+        "per_iteration_s": timings[1]["steps"] / (timings[1]["n_steps"] - 1) if timings[1]["n_steps"] > 1 else None,
         "timing_s": timings[0],
         "timing_cached_s": timings[1],
     }
@@ -1416,6 +1417,31 @@ def _fmt_time(s: float | None) -> str:
     return f"{s * 1e6:.1f} us"
 
 
+def _tune_lines(r: dict[str, Any]) -> list[str]:
+    """Row 5's lines: the two runs' wall times and counts, then where each run's time went."""
+    per = _fmt_time(r["per_iteration_s"]) if r.get("per_iteration_s") else "-"
+    lines = [
+        f"5    {r['command']}: {_fmt_time(r['wall_s'])} wall (empty compile cache; from the cache "
+        f"{_fmt_time(r['wall_cached_s']) if 'wall_cached_s' in r else '-'}), {r['iterations']} iterations, "
+        f"{r['simulations']} simulations ({per} per iteration after the first), "
+        f"cost {r['initial_cost']:.4g} -> {r['best_cost']:.4g}"
+    ]
+    for label, key, wall in (
+        ("empty cache", "timing_s", "wall_s"),
+        ("from the cache", "timing_cached_s", "wall_cached_s"),
+    ):
+        if key in r:
+            t = r[key]
+            rest = r[wall] - sum(v for k, v in t.items() if k != "n_steps")
+            lines.append(
+                f"       {label}: start, imports and exit {_fmt_time(rest)}, setup {_fmt_time(t['setup'])}, "
+                f"first step {_fmt_time(t['first_step'])}, {max(t['n_steps'] - 1, 0)} more "
+                f"{_fmt_time(t['steps'])}, summaries {_fmt_time(t['summaries'])}, plots and files "
+                f"{_fmt_time(t['outputs'])}"
+            )
+    return lines
+
+
 def format_table(results: dict[str, Any]) -> str:
     """One table of every row's times and ratios, then the targets and the agreement checks."""
     lines = []
@@ -1485,25 +1511,7 @@ def format_table(results: dict[str, Any]) -> str:
             )
             line("4", e, per, f"{e['median_s'] / base:.2f}x", r["disagreement"] if i == 0 else None)
     if "tune" in rows:
-        r = rows["tune"]
-        lines.append(
-            f"5    {r['command']}: {_fmt_time(r['wall_s'])} wall (empty compile cache; from the cache "
-            f"{_fmt_time(r['wall_cached_s']) if 'wall_cached_s' in r else '-'}), {r['iterations']} iterations, "
-            f"{r['simulations']} simulations ({_fmt_time(r['per_iteration_s'])} per iteration), "
-            f"cost {r['initial_cost']:.4g} -> {r['best_cost']:.4g}"
-        )
-        for label, key, wall in (
-            ("empty cache", "timing_s", "wall_s"),
-            ("from the cache", "timing_cached_s", "wall_cached_s"),
-        ):
-            if key in r:
-                t = r[key]
-                rest = r[wall] - sum(v for k, v in t.items() if k != "n_steps")
-                lines.append(
-                    f"       {label}: start and imports {_fmt_time(rest)}, setup {_fmt_time(t['setup'])}, first step "
-                    f"{_fmt_time(t['first_step'])}, {t['n_steps'] - 1} more steps {_fmt_time(t['steps'])}, summaries "
-                    f"{_fmt_time(t['summaries'])}, plots and files {_fmt_time(t['outputs'])}"
-                )
+        lines.extend(_tune_lines(rows["tune"]))
     if "precision" in rows:
         from benchmarks import work_precision
 

@@ -40,7 +40,7 @@ MIN_COMPILE_S = 0.0
 """Programs compiled faster than this [s] are not written to the cache (0: every program is)."""
 MAX_ENV = "JAXFLEX_CACHE_MAX_MB"
 MAX_BYTES = 256 * 2**20
-"""Default bound on the cache folder [bytes] (a job's programs take a few hundred kB)."""
+"""Default bound on the cache folder [bytes] (a tune job's programs take about 0.6 MB)."""
 
 
 def default_dir(environ: Mapping[str, str] | None = None) -> pathlib.Path:

@@ -30,7 +30,7 @@ TINY = bench.Sizes(
     grad_pair_t_final=0.01,
     mc_samples=3,
     mc_t_final=0.2,
-    tune_iterations=1,
+    tune_iterations=3,
     tune_t_final=0.2,
     repeats=1,
     slow_repeats=1,
@@ -441,7 +441,9 @@ def test_tune_row_runs_the_command(tmp_path, monkeypatch):
         t = row[key]
         assert t["n_steps"] == TINY.tune_iterations and t["first_step"] > 0
         assert 0 < sum(v for k, v in t.items() if k != "n_steps") < row[wall]
-    assert row["per_iteration_s"] == row["timing_cached_s"]["steps"] / max(TINY.tune_iterations - 1, 1)
+    assert 0 < row["per_iteration_s"] < row["timing_cached_s"]["steps"]  # two steps after the first
+    lines = bench._tune_lines(row)
+    assert len(lines) == 3 and all(f"{TINY.tune_iterations - 1} more " in line for line in lines[1:])
     assert not user_cache.exists()  # a cache of its own: the user's is neither read nor written
     assert not list(work.iterdir())  # the run's folder (and its cache) is removed afterwards
 

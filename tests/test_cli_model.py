@@ -139,7 +139,7 @@ def test_commands_keep_compiled_programs_in_the_cache_folder(tmp_path):
     assert _compile_cache.MIN_COMPILE_S == 0.0
     assert entries == sorted(p.name for p in folder.iterdir())
     entries = sorted(p.name for p in folder.iterdir())
-    # Over its bound the folder loses the programs written longest ago, at the next command's start.
+    # Over its bound the folder loses the programs used longest ago, at the next command's start.
     size = sum(p.stat().st_size for p in folder.iterdir())
     junk = folder / "old-program"
     junk.write_bytes(b"0" * 2**20)

@@ -250,22 +250,31 @@ def test_tune_eps_on_a_slew_job_says_it_changes_nothing(capsys, tune_dir, tmp_pa
     assert "note: --tune-eps changes nothing here: the collocated controller's space on a quintic reference" in text
     tuned = json.loads((out / "summary.json").read_text())["tuned"]
     assert tuned == json.loads((tune_dir / "out" / "summary.json").read_text())["tuned"]
+    # The LQR has no switching rate at all.
+    rc, text, err = _run(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", tmp_path / "lqr", "--quiet",
+                                  "--tune-eps", "--controller", "lqr"])  # fmt: skip
+    assert rc == 0, err
+    assert "note: --tune-eps changes nothing here: the lqr controller's space has no switching rate" in text
 
 
 def test_tune_names_the_parameters_that_end_on_a_bound(capsys, tmp_path):
-    # A search space bound that stops the search is named on screen and in summary.json: here a
-    # tuner.lam_max that cuts the paper job's lambda off below its start's, so every lambda sits on it.
+    # A search space bound that stops the search is named on screen and in summary.json: the paper
+    # job's lambda starts on a tuner.lam_max of 0.5 and its gradient pushes every channel against it,
+    # so the tuned point (the best of the run) has each lambda on the bound.
     cfg = tmp_path / "bounded.toml"
     cfg.write_text("[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.05\ndt = 1e-3\n"
-                   "[tuner]\niterations = 1\nlam_max = 0.5\n[initial]\nlam = [0.5, 0.5, 0.5]\n")  # fmt: skip
+                   "[tuner]\niterations = 2\nlam_max = 0.5\n[initial]\nlam = [0.5, 0.5, 0.5]\n")  # fmt: skip
     rc, text, err = _run(capsys, ["tune", "--config", cfg, "--out", tmp_path / "o", "--quiet"])
     assert rc == 0, err
     at = json.loads((tmp_path / "o" / "summary.json").read_text())["at_bounds"]
-    upper = [e["name"] for e in at if e["side"] == "upper"]
-    assert upper == ["log_lam_theta", "log_lam_a1", "log_lam_a2"]
-    for e in at:
-        line = f"note: the tuned {e['name']} = {e['value']:.4g} is at its {e['side']} bound {e['bound']:.4g}"
+    upper = [e for e in at if e["side"] == "upper"]
+    assert [e["name"] for e in upper] == ["log_lam_theta", "log_lam_a1", "log_lam_a2"]
+    for e in upper:
+        assert e["natural"] == [pytest.approx(0.5, rel=1e-3), pytest.approx(0.5, rel=1e-14)]
+        name = e["name"].removeprefix("log_")
+        line = f"note: the tuned {name} = 0.5 ({e['name']} = -0.6931) is at its upper bound 0.5 (tuner.lam_max)"
         assert line in text
+    assert text.count("note: the tuned") == len(at)
 
 
 @pytest.mark.parametrize("command", ["tune", "sweep", "montecarlo"])

@@ -143,6 +143,10 @@ def test_space_selects_any_leaf_with_masks_ties_and_bounds(problem):
     assert space.at_bounds(jnp.array([1e-2, 1.0, 1e9, -1e9])) == []  # infinite bounds are never reached
     with pytest.raises(ValueError, match=r"at_bounds: theta must have shape \(4,\), got \(3,\)"):
         space.at_bounds(jnp.zeros(3))
+    # A half-open range: within rtol of max(1, |bound|) of its one bound.
+    half = Space.build(problem, [Leaf("reference.y", mask=[False, True, True], bounds=(-50.0, np.inf))])
+    assert [e["name"] for e in half.at_bounds(jnp.array([-50.0 + 0.04, -49.9]))] == ["y_a1"]
+    assert half.at_bounds(jnp.array([5e-4, 1e3])) == []
     # A tuned reference is differentiated through the whole cost (its slew traced).
     refs = Space.build(problem, ["reference.y"])
     assert refs.names() == ["y_theta", "y_a1", "y_a2"]
@@ -601,7 +605,8 @@ def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
     assert "paper gains" in text and "tuned" in text and "peak PZT 2" in text and "compilations of the step: 1" in text
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"initial", "tuned", "dt", "t_final", "switching", "u_limit_V", "iterations", "wall_time_s",
-                            "structure", "reference", "paper_job", "reference_tuned", "timing_s", "at_bounds"}  # fmt: skip
+                            "structure", "reference", "paper_job", "reference_tuned", "timing_s",
+                            "at_bounds"}  # fmt: skip
     # Where the wall time went: three steps (no rejection), parts that add up to no more than the whole.
     timing = summary["timing_s"]
     assert set(timing) == {"setup", "first_step", "steps", "n_steps", "summaries", "outputs"}

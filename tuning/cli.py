@@ -93,14 +93,25 @@ def _history_record(result, s: dict) -> dict:
     }
 
 
-def _print_at_bounds(at_bounds: list[dict], which: str = "") -> None:
-    """One note per tuned parameter that ended on a bound of the search space."""
+def _print_at_bounds(at_bounds: list[dict], problem, paper: bool, which: str = "") -> None:
+    """One note per tuned parameter that ended on a bound of the search space, in the leaf's own
+    units (the log in brackets for a leaf searched in log space), with what sets the bound where
+    it is known."""
     for e in at_bounds:
-        natural = f" (e^: {e['natural'][0]:.4g} against {e['natural'][1]:.4g})" if "natural" in e else ""
-        print(
-            f"note: the {which}tuned {e['name']} = {e['value']:.4g} is at its {e['side']} bound {e['bound']:.4g}"
-            f"{natural}: the search could go no further that way (history.json has the bounds)"
-        )
+        name = e["name"]
+        if "natural" in e:
+            (value, bound), plain = e["natural"], name.removeprefix("log_")
+            what = f"{plain} = {value:.4g} ({name} = {e['value']:.4g}) is at its {e['side']} bound {bound:.4g}"
+        else:
+            what = f"{name} = {e['value']:.4g} is at its {e['side']} bound {e['bound']:.4g}"
+        why = ""
+        if e["side"] == "upper" and name.startswith(("log_lam_", "log_rate_")):
+            why = (
+                " (tuner.lam_max)"
+                if paper and name.startswith("log_lam_")
+                else f" (RK4's step-size limit at dt = {problem.dt:g} s: a smaller [problem] dt raises it)"
+            )
+        print(f"note: the {which}tuned {what}{why}: the search could go no further that way")
 
 
 def _check_robust_args(args: argparse.Namespace) -> None:
@@ -200,9 +211,14 @@ def _run_tune(args: argparse.Namespace) -> int:
         for key in ("lam_bounds", "k_span", "tune_eps"):  # the structure's space sets them (switching rates tuned)
             kwargs.pop(key, None)
         if args.tune_eps:
+            does = (
+                "has no switching rate (it tunes log Q and log R)"
+                if problem.switching is None
+                else f"on a {reference} reference tunes its switching rates k/eps already"
+            )
             print(
-                f"jaxflex tune: note: --tune-eps changes nothing here: the {structure} controller's space on a "
-                f"{reference} reference tunes its switching rates k/eps already (the flag is for the paper's job)"
+                f"jaxflex tune: note: --tune-eps changes nothing here: the {structure} controller's space {does} "
+                "(the flag is for the paper's job)"
             )
     kwargs["space"] = None if paper else structure_space(problem, tune_eps=True)
     job = {"structure": structure, "reference": reference, "paper_job": paper}
@@ -236,7 +252,7 @@ def _run_tune(args: argparse.Namespace) -> int:
         print("warning: the tuned slew does not settle within the horizon")
     elif not paper and s["tuned"]["slew_time_s"] is None:
         print("warning: the tuned slew is not done within the horizon (joint within 1 % and |tip| < 0.1 mm)")
-    _print_at_bounds(result.at_bounds())
+    _print_at_bounds(result.at_bounds(), problem, paper)
     columns = {
         start: (result.initial_controller, result.initial_reference),
         "tuned": (result.controller, result.reference),
@@ -347,7 +363,7 @@ def _run_robust(
         f"closed-loop simulations: nominal {nominal.n_simulations}, robust {result.n_simulations} "
         f"(x {args.robust} plants), rejected steps: {nominal.n_rejected} / {result.n_rejected}"
     )
-    _print_at_bounds(result.at_bounds(), "robust-tuned ")
+    _print_at_bounds(result.at_bounds(), problem, bool(job and job.get("paper_job")), "robust-tuned ")
     plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
     jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})

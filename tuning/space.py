@@ -326,7 +326,7 @@ class Space:
 
     def at_bounds(self, theta: Any, rtol: float = 1e-3) -> list[dict]:
         """The parameters of θ that sit on a bound of the space: within ``rtol`` of the span
-        hi - lo (or of 1 for a half-open range) from a finite bound. One dict each, in θ order:
+        hi - lo (of max(1, |bound|) for a half-open range) from a finite bound. One dict each, in θ order:
         ``name``, ``side`` ("lower"/"upper"), ``value`` and ``bound`` (θ's own units: the log for
         a leaf searched in log space) and, for those, ``natural`` = (e^value, e^bound)."""
         theta = np.asarray(theta, dtype=float)
@@ -335,9 +335,9 @@ class Space:
         logs = np.concatenate([np.full(sel.size, sel.log) for sel in self.selected]) if self.selected else []
         found = []
         for name, v, lo, hi, log in zip(self.names(), theta, self.lo, self.hi, logs):
-            span = hi - lo if np.isfinite(hi - lo) else 1.0
             for side, bound in (("lower", lo), ("upper", hi)):
-                if np.isfinite(bound) and abs(v - bound) <= rtol * span:
+                scale = hi - lo if np.isfinite(hi - lo) else max(1.0, abs(bound))
+                if np.isfinite(bound) and abs(v - bound) <= rtol * scale:
                     entry = {"name": name, "side": side, "value": float(v), "bound": float(bound)}
                     if log:
                         entry["natural"] = (float(np.exp(v)), float(np.exp(bound)))
