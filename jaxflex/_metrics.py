@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._trajectory import Trajectory
+from ._validation import is_concrete, tracing
 
 
 @jax.tree_util.register_dataclass
@@ -139,7 +140,18 @@ def trajectory_metrics(
     traj: Trajectory, tol: float = 0.01, explode_m: float = math.inf, every: int = 1, tip_tol_m: float = 1e-4
 ) -> Metrics:
     """``Metrics`` of a stored trajectory (``every``: steps per stored sample, for ``diverged_step``;
-    ``tol``: the joint's settling band, a fraction of the slew; ``tip_tol_m``: the tip band [m])."""
+    ``tol``: the joint's settling band, a fraction of the slew; ``tip_tol_m``: the tip band [m]).
+
+    Pure JAX (jit, vmap); called on concrete arrays outside a trace it runs as one compiled program
+    per set of shapes (operation by operation its first call took ~1 s on the CPU), with the same
+    numbers.
+    """
+    if is_concrete(traj) and not tracing():
+        return _trajectory_metrics_jit(traj, tol, explode_m, every, tip_tol_m)
+    return _trajectory_metrics(traj, tol, explode_m, every, tip_tol_m)
+
+
+def _trajectory_metrics(traj: Trajectory, tol: Any, explode_m: Any, every: Any, tip_tol_m: Any) -> Metrics:
     finite = jnp.all(jnp.isfinite(traj.x), axis=-1) & jnp.all(jnp.isfinite(traj.u), axis=-1)
     bad = ~finite | jnp.any(jnp.abs(traj.y) > explode_m, axis=-1)
     diverged_step = jnp.where(jnp.any(bad), jnp.argmax(bad) * every, -1).astype(jnp.int32)
@@ -152,6 +164,9 @@ def trajectory_metrics(
         final_error_m=final_error(traj),
         diverged_step=diverged_step,
     )
+
+
+_trajectory_metrics_jit = jax.jit(_trajectory_metrics)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -73,6 +73,22 @@ def to_statespace(model: Model, *, tip: bool = True) -> StateSpace:
     return StateSpace(A, B, C, np.zeros((C.shape[0], B.shape[1])), _state_names(model.n_modes), inputs, outputs)
 
 
+def _linearised(plant: Model, controller: Any) -> tuple[jax.Array, jax.Array]:
+    """(d x'/d x, d x'/d r) of ``controller`` on ``plant`` at x = 0, r = 0, t = 0."""
+    dtype = jnp.result_type(plant.A)
+    x0 = jnp.zeros(plant.n_states, dtype)
+    r0 = jnp.zeros(plant.n_outputs, dtype)
+
+    def rhs(x, r):
+        u, _ = controller(jnp.zeros((), dtype), x, Setpoint(r))
+        return plant.A @ x + plant.B @ u
+
+    return jax.jacfwd(rhs, argnums=(0, 1))(x0, r0)
+
+
+_linearised_jit = jax.jit(_linearised)
+
+
 def closed_loop_statespace(plant: Model, controller: Any, *, tip: bool = True) -> StateSpace:
     """``controller`` on ``plant`` linearised at rest with zero tracking error (no saturation).
 
@@ -82,15 +98,10 @@ def closed_loop_statespace(plant: Model, controller: Any, *, tip: bool = True) -
     """
     if not isinstance(plant, Model):
         raise TypeError(f"plant must be a jaxflex.Model (build_model), got {type(plant).__name__}")
-    dtype = jnp.result_type(plant.A)
-    x0 = jnp.zeros(plant.n_states, dtype)
-    r0 = jnp.zeros(plant.n_outputs, dtype)
-
-    def rhs(x, r):
-        u, _ = controller(jnp.zeros((), dtype), x, Setpoint(r))
-        return plant.A @ x + plant.B @ u
-
-    A, B = jax.jacfwd(rhs, argnums=(0, 1))(x0, r0)
+    try:  # one compiled program (operation by operation: ~1 s on the CPU the first time)
+        A, B = _linearised_jit(plant, controller)
+    except TypeError:  # a controller that is not a pytree cannot be a jit argument: the same, eagerly
+        A, B = _linearised(plant, controller)
     A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
         raise ValueError("the linearised closed loop is not finite: check the controller's gains and the plant")

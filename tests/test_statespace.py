@@ -1,5 +1,6 @@
 """State-space export: the open loop and linearised closed loops, checked against python-control."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -65,6 +66,13 @@ def test_closed_loop_of_a_linear_law_is_exact(model):
 def test_closed_loop_of_the_collocated_law_feeds_back_the_hub_only(model):
     ctrl = jf.CollocatedSMC.build(model)
     cl = jf.closed_loop_statespace(model, ctrl)
+    # One compiled program (the controller is its argument), equal to the op-by-op Jacobians to round-off.
+    from jaxflex import _statespace
+
+    with jax.disable_jit():
+        A, B = _statespace._linearised(model, ctrl)
+    np.testing.assert_allclose(cl.A, A, rtol=1e-14, atol=1e-12)
+    np.testing.assert_allclose(cl.B, B, rtol=1e-14, atol=1e-12)
     du = cl.A - np.asarray(model.A)  # B K_lin of the linearised law
     n_q = model.n_states // 2
     assert np.all(du[:, [i for i in range(model.n_states) if i not in (0, n_q)]] == 0.0)
