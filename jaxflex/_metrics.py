@@ -20,8 +20,10 @@ moving reference: a slew is done when the link has arrived) and |w(L)| <= ``tip_
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -66,31 +68,57 @@ class Metrics:
         return self.diverged_step >= 0
 
 
+def _compiled_outside_trace(fn: Callable) -> Callable:
+    """``fn``, run as one compiled program per set of shapes when called on concrete values outside
+    a trace (operation by operation, the first call of ``trajectory_metrics`` took 1.5 s on the CPU,
+    compiled 0.27 s), and as itself under ``jit``, ``vmap`` or ``grad``: the same numbers either way.
+    ``fn.jitted`` is the compiled form, ``fn.__wrapped__`` the plain one."""
+    jitted = jax.jit(fn)
+    signature = inspect.signature(fn)
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        if is_concrete(args, kwargs) and not tracing():
+            bound = signature.bind(*args, **kwargs)  # every argument by position: one program per shapes
+            bound.apply_defaults()
+            return jitted(*bound.args)
+        return fn(*args, **kwargs)
+
+    wrapper.jitted = jitted
+    return wrapper
+
+
+@_compiled_outside_trace
 def peak_voltage(traj: Trajectory) -> jax.Array:
     """max_t |u_i(t)| of the commanded voltages [V], shape (n_inputs,)."""
     return jnp.max(jnp.abs(traj.u), axis=-2)
 
 
+@_compiled_outside_trace
 def max_modal_tip(traj: Trajectory) -> jax.Array:
     """max_t |phi_i(L) a_i(t)|, the peak modal contributions to the tip [m], shape (n_modes,)."""
     return jnp.max(jnp.abs(traj.y[..., 1:]), axis=-2)
 
 
+@_compiled_outside_trace
 def tip_deflection(traj: Trajectory) -> jax.Array:
     """w(L, t) = sum_i phi_i(L) a_i(t), the tip deflection [m] at every sample."""
     return jnp.sum(traj.y[..., 1:], axis=-1)
 
 
+@_compiled_outside_trace
 def final_error(traj: Trajectory) -> jax.Array:
     """y(t_final) - r(t_final) per output, in output units (m)."""
     return traj.y[..., -1, :] - traj.r[..., -1, :]
 
 
+@_compiled_outside_trace
 def slew(traj: Trajectory) -> jax.Array:
     """The joint move asked for, r_1(T) - y_1(0) [m of tip arc]."""
     return traj.r[..., -1, 0] - traj.y[..., 0, 0]
 
 
+@_compiled_outside_trace
 def settle_time(t: jax.Array, y: jax.Array, target: jax.Array, tol: float = 0.01, scale: Any = None) -> jax.Array:
     """Last time [s] at which ``y`` is outside ``tol * |scale|`` of ``target``.
 
@@ -104,6 +132,7 @@ def settle_time(t: jax.Array, y: jax.Array, target: jax.Array, tol: float = 0.01
     return _last_time(t, ~(jnp.abs(y - target) <= tol * jnp.abs(scale)))
 
 
+@_compiled_outside_trace
 def joint_settle_time(traj: Trajectory, tol: float = 0.01) -> jax.Array:
     """Settle time [s] of the joint: last time |y_1 - r_1(t)| > tol * |slew|."""
     return settle_time(traj.t, traj.y[:, 0], traj.r[:, 0], tol, slew(traj))
@@ -117,6 +146,7 @@ def _last_time(t: jax.Array, outside: jax.Array) -> jax.Array:
     return jnp.where(last < 0, 0.0, jnp.where(last == outside.shape[-1] - 1, jnp.inf, t_last))
 
 
+@_compiled_outside_trace
 def slew_time(traj: Trajectory, tol: float = 0.01, tip_tol_m: float = 1e-4) -> jax.Array:
     """Slew time [s]: last time the joint is outside ``tol`` of the slew about its final target
     r_1(T), or |w(L)| > ``tip_tol_m``."""
@@ -125,6 +155,7 @@ def slew_time(traj: Trajectory, tol: float = 0.01, tip_tol_m: float = 1e-4) -> j
     return _last_time(traj.t, outside)
 
 
+@_compiled_outside_trace
 def reaching_time(t: jax.Array, s: jax.Array, band: jax.Array) -> jax.Array:
     """First time [s] at which |s| <= band (``inf`` if never), for s of shape (n_samples,).
 
@@ -136,22 +167,16 @@ def reaching_time(t: jax.Array, s: jax.Array, band: jax.Array) -> jax.Array:
     return jnp.where(jnp.any(inside), t[first], jnp.inf)
 
 
+@_compiled_outside_trace
 def trajectory_metrics(
     traj: Trajectory, tol: float = 0.01, explode_m: float = math.inf, every: int = 1, tip_tol_m: float = 1e-4
 ) -> Metrics:
     """``Metrics`` of a stored trajectory (``every``: steps per stored sample, for ``diverged_step``;
     ``tol``: the joint's settling band, a fraction of the slew; ``tip_tol_m``: the tip band [m]).
 
-    Pure JAX (jit, vmap); called on concrete arrays outside a trace it runs as one compiled program
-    per set of shapes (operation by operation its first call took ~1 s on the CPU), with the same
-    numbers.
+    Pure JAX (jit, vmap); called on concrete arrays outside a trace it runs compiled, like every
+    metric here (``_compiled_outside_trace``).
     """
-    if is_concrete(traj) and not tracing():
-        return _trajectory_metrics_jit(traj, tol, explode_m, every, tip_tol_m)
-    return _trajectory_metrics(traj, tol, explode_m, every, tip_tol_m)
-
-
-def _trajectory_metrics(traj: Trajectory, tol: Any, explode_m: Any, every: Any, tip_tol_m: Any) -> Metrics:
     finite = jnp.all(jnp.isfinite(traj.x), axis=-1) & jnp.all(jnp.isfinite(traj.u), axis=-1)
     bad = ~finite | jnp.any(jnp.abs(traj.y) > explode_m, axis=-1)
     diverged_step = jnp.where(jnp.any(bad), jnp.argmax(bad) * every, -1).astype(jnp.int32)
@@ -165,8 +190,6 @@ def _trajectory_metrics(traj: Trajectory, tol: Any, explode_m: Any, every: Any, 
         diverged_step=diverged_step,
     )
 
-
-_trajectory_metrics_jit = jax.jit(_trajectory_metrics)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -279,18 +279,23 @@ def test_running_metrics_match_the_stored_trajectory(sim):
 def test_eager_metrics_are_one_compiled_program_with_the_op_by_op_numbers(sim):
     # Outside a trace trajectory_metrics runs compiled (its first call op by op took ~1.6 s); the
     # numbers equal the op-by-op ones to the bit, under jit and vmap it is the plain function.
-    from jaxflex import _metrics
-
     _, _, traj = sim
     for args in ((0.01, math.inf, 1, 1e-4), (0.02, 1e-3, 5, 2e-4)):
         compiled = jf.trajectory_metrics(traj, *args[:2], every=args[2], tip_tol_m=args[3])
         with jax.disable_jit():
-            plain = _metrics._trajectory_metrics(traj, *args)
+            plain = jf.trajectory_metrics.__wrapped__(traj, *args)
         for name in compiled.__dataclass_fields__:
             np.testing.assert_array_equal(getattr(compiled, name), getattr(plain, name), err_msg=name)
-    size = _metrics._trajectory_metrics_jit._cache_size()
+    size = jf.trajectory_metrics.jitted._cache_size()
     jf.trajectory_metrics(traj, 0.03)  # another tolerance: the same program
-    assert _metrics._trajectory_metrics_jit._cache_size() == size
+    assert jf.trajectory_metrics.jitted._cache_size() == size
+    # Every public metric the same way.
+    for fn, args in ((jf.joint_settle_time, (traj, 0.02)), (jf.slew_time, (traj,)), (jf.peak_voltage, (traj,)),
+                     (jf.settle_time, (traj.t, traj.y[:, 0], traj.r[:, 0])), (jf.tip_deflection, (traj,))):  # fmt: skip
+        with jax.disable_jit():
+            plain = fn.__wrapped__(*args)
+        np.testing.assert_array_equal(fn(*args), plain, err_msg=fn.__name__)
+        assert fn.jitted._cache_size() >= 1
     batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), traj)
     vm = jax.vmap(jf.trajectory_metrics)(batch)
     np.testing.assert_array_equal(vm.slew_time_s, [jf.trajectory_metrics(traj).slew_time_s] * 2)
