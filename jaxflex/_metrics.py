@@ -78,11 +78,13 @@ def _compiled_outside_trace(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        if is_concrete(args, kwargs) and not tracing():
-            bound = signature.bind(*args, **kwargs)  # every argument by position: one program per shapes
-            bound.apply_defaults()
-            return jitted(*bound.args)
-        return fn(*args, **kwargs)
+        bound = signature.bind(*args, **kwargs)  # every argument by position: one program per shapes
+        bound.apply_defaults()
+        # A list of samples is an array (not a pytree of scalars).
+        args = tuple(jnp.asarray(a) if isinstance(a, (list, tuple)) else a for a in bound.args)
+        if is_concrete(args) and not tracing():
+            return jitted(*args)
+        return fn(*args)
 
     wrapper.jitted = jitted
     return wrapper

@@ -296,6 +296,9 @@ def test_eager_metrics_are_one_compiled_program_with_the_op_by_op_numbers(sim):
             plain = fn.__wrapped__(*args)
         np.testing.assert_array_equal(fn(*args), plain, err_msg=fn.__name__)
         assert fn.jitted._cache_size() >= 1
+    # Samples given as lists are arrays.
+    assert float(jf.settle_time([0.0, 0.1, 0.2, 0.3], [0.0, 0.5, 0.995, 1.0], 1.0)) == pytest.approx(0.1)
+    assert float(jf.reaching_time([0.0, 0.1, 0.2], [1.0, 0.5, 0.0], 0.1)) == pytest.approx(0.2)
     batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), traj)
     vm = jax.vmap(jf.trajectory_metrics)(batch)
     np.testing.assert_array_equal(vm.slew_time_s, [jf.trajectory_metrics(traj).slew_time_s] * 2)
