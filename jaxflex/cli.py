@@ -86,7 +86,23 @@ def _rig_from_args(args: argparse.Namespace):
             f"{given[0]} with --config: set it in the file's [plant] table (n_elements, n_modes, pzt_cross_stiffness)"
         )
     rig = jf.Rig.from_toml(args.config, allow_missing=True)
+    _note_other_tables(args.config)
     return rig, f"rig of {args.config}, {rig.n_elements} elements, {rig.n_modes} modes, {rig.n_patches} patches"
+
+
+def _note_other_tables(path: str) -> None:
+    """One line on stderr when the file holds tables besides [plant]: ``jaxflex model`` reads the rig
+    only, so a misspelt [tuner] or [problem] is not caught here (``jaxflex tune`` checks them all)."""
+    import tomllib
+
+    with open(path, "rb") as f:  # Rig.from_toml has read and validated it already
+        others = sorted(k for k in tomllib.load(f) if k != "plant")
+    if others:
+        tables = ", ".join(f"[{k}]" for k in others)
+        print(
+            f"jaxflex model: note: reads only [plant] of {path}; {tables} not checked here (jaxflex tune checks them)",
+            file=sys.stderr,
+        )
 
 
 def _print_matrix(name: str, unit: str, a) -> None:

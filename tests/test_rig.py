@@ -176,7 +176,11 @@ def _write(path: pathlib.Path, text: str) -> pathlib.Path:
 def test_model_command_prints_the_rig_of_a_config_and_draws_it(tmp_path, capsys):
     cfg = _write(tmp_path / "rig.toml", "[plant]\nL = 0.8\nn_elements = 30\n\n[tuner]\niterations = 3\n")
     assert cli.main(["model", "--config", str(cfg), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
+    out = capsys.readouterr()
+    report = json.loads(out.out)
+    # The other tables are not the model's to check: said once, on stderr (the JSON stays clean).
+    note = f"jaxflex model: note: reads only [plant] of {cfg}; [tuner] not checked here (jaxflex tune checks them)"
+    assert out.err == note + "\n"
     model = jf.build_model(jf.LinkParams.paper().replace(L=0.8), 30)
     np.testing.assert_allclose(report["omega_rad_s"], np.asarray(model.omega), rtol=1e-12)
     np.testing.assert_allclose(report["M"], np.asarray(model.M), rtol=1e-12)
@@ -184,6 +188,7 @@ def test_model_command_prints_the_rig_of_a_config_and_draws_it(tmp_path, capsys)
     # pictures
     figs = tmp_path / "figs"
     assert cli.main(["model", "--config", str(EXAMPLES / "steel_rig.toml"), "--plot", str(figs)]) == 0
+    assert "note" not in capsys.readouterr().err  # a rig-only file
     for name in ("mode_shapes.png", "poles.png", "bode.png"):
         data = (figs / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
