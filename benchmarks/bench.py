@@ -1120,9 +1120,10 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
                 raise RuntimeError(
                     f"bench: {' '.join(cmd[2:])} failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}"
                 )
-            timings.append(json.loads((pathlib.Path(tmp) / "summary.json").read_text())["timing_s"])
+            written = json.loads((pathlib.Path(tmp) / "summary.json").read_text())
+            timings.append(written["timing_s"])
             if len(walls) == 1:
-                summary = json.loads((pathlib.Path(tmp) / "summary.json").read_text())
+                summary = written
                 history = json.loads((pathlib.Path(tmp) / "history.json").read_text())
         wall, wall_cached = walls
     costs = [float(r["cost"]) for r in history["history"]]

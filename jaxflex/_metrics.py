@@ -193,7 +193,6 @@ def trajectory_metrics(
     )
 
 
-
 @dataclasses.dataclass(frozen=True)
 class Spec:
     """What a closed-loop response must achieve to pass.

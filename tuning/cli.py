@@ -252,7 +252,8 @@ def _run_tune(args: argparse.Namespace) -> int:
         print("warning: the tuned slew does not settle within the horizon")
     elif not paper and s["tuned"]["slew_time_s"] is None:
         print("warning: the tuned slew is not done within the horizon (joint within 1 % and |tip| < 0.1 mm)")
-    _print_at_bounds(result.at_bounds(), problem, paper)
+    at_bounds = result.at_bounds()
+    _print_at_bounds(at_bounds, problem, paper)
     columns = {
         start: (result.initial_controller, result.initial_reference),
         "tuned": (result.controller, result.reference),
@@ -273,7 +274,7 @@ def _run_tune(args: argparse.Namespace) -> int:
         **_summary_header(problem, s["initial"], s["tuned"], s["iterations"]),
         **job,
         "reference_tuned": reference_report(result.reference),
-        "at_bounds": result.at_bounds(),
+        "at_bounds": at_bounds,
         # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
         "wall_time_s": t_setup + s["wall_time_s"] + (time.perf_counter() - t_after),
         # This session's share of it [s]: the job's setup (model build, problem), the tuner's first
@@ -363,7 +364,8 @@ def _run_robust(
         f"closed-loop simulations: nominal {nominal.n_simulations}, robust {result.n_simulations} "
         f"(x {args.robust} plants), rejected steps: {nominal.n_rejected} / {result.n_rejected}"
     )
-    _print_at_bounds(result.at_bounds(), problem, bool(job and job.get("paper_job")), "robust-tuned ")
+    at_bounds = result.at_bounds()
+    _print_at_bounds(at_bounds, problem, bool(job and job.get("paper_job")), "robust-tuned ")
     plot_response(problem, columns, out / "response.png")
     plot_history(result.history, out / "cost_history.png", problem.limits)
     jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})
@@ -372,7 +374,7 @@ def _run_robust(
         **_summary_header(problem, sn["initial"], s["tuned"], s["iterations"]),
         **(job or {}),
         "reference_tuned": reference_report(result.reference),
-        "at_bounds": result.at_bounds(),
+        "at_bounds": at_bounds,
         "nominal_tuned": _keys(sn["tuned"]),
         "robust": {
             "n_train": args.robust,

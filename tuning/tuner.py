@@ -99,7 +99,7 @@ class TuneResult:
 
     def at_bounds(self, rtol: float = 1e-3) -> list[dict]:
         """The tuned point's parameters that sit on a bound of the search space
-        (``Space.at_bounds``): the cost may go lower beyond them, if the bound allows."""
+        (``Space.at_bounds``): the search could go no further that way."""
         if self.state is None or self.state.best_theta is None:
             return []
         return self.space.at_bounds(self.state.best_theta, rtol)
