@@ -39,9 +39,7 @@ class HubPD(jf.Controller):
     @classmethod
     def build(cls, model, kp=9.0, kd=4.0):
         dtype = model.A.dtype
-        return cls(
-            jnp.asarray(kp, dtype), jnp.asarray(kd, dtype), model.C[0], (model.C @ model.A)[0], model.n_inputs
-        )
+        return cls(jnp.asarray(kp, dtype), jnp.asarray(kd, dtype), model.C[0], (model.C @ model.A)[0], model.n_inputs)
 
     def __call__(self, t, x, reference):
         r, r_dot, _ = reference(t)

@@ -68,9 +68,7 @@ def forward_value_and_grad(
     (controller, reference), tangents = parameter_tangents(space, theta)
     u_limit = problem.limits if problem.saturate else None
     t_final, dt = float(problem.t_final), float(problem.dt)
-    traj, dx = jf.simulate_jvp(
-        problem.model, controller, reference, tangents, t_final=t_final, dt=dt, u_limit=u_limit
-    )
+    traj, dx = jf.simulate_jvp(problem.model, controller, reference, tangents, t_final=t_final, dt=dt, u_limit=u_limit)
 
     def cost_of_states(th, xs):
         c, r = space.unflatten(th)
