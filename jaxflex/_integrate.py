@@ -448,9 +448,11 @@ def _check_loop(plant: Any, controller: Any, batch: bool = False) -> None:
     check_model_finite(plant, "the plant")
 
 
-def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool) -> tuple[float, float]:
-    """(fastest closed-loop rate, fastest open-loop rate or 0) [1/s]."""
-    _check_loop(plant, controller, batch)
+def _rates(plant: Model, controller: Any, u_limit: Any, batch: bool, checked: bool = False) -> tuple[float, float]:
+    """(fastest closed-loop rate, fastest open-loop rate or 0) [1/s]. ``checked``: the caller has made
+    ``_check_loop``'s checks already (``simulate``'s own)."""
+    if not checked:
+        _check_loop(plant, controller, batch)
     # Concrete plant and controller inside an outer trace (e.g. jit over the reference alone): evaluate
     # the Jacobian now, operation by operation, rather than staging it into that trace; outside a
     # trace, the compiled Jacobian (one program per controller type, ~6 ms less per eager simulate).
@@ -498,11 +500,17 @@ def advised_dt(limit: float) -> float:
 def check_step_size(plant: Model, controller: Any, dt: float, u_limit: Any = None, *, batch: bool = False) -> None:
     """Raise ``ValueError`` naming the fastest rate and the largest accepted dt if RK4 at
     ``dt`` would be unstable for ``controller`` on ``plant`` (concrete values only)."""
+    _check_step_size(plant, controller, dt, u_limit, batch=batch)
+
+
+def _check_step_size(
+    plant: Model, controller: Any, dt: float, u_limit: Any = None, *, batch: bool = False, checked: bool = False
+) -> None:
     if dt is None or isinstance(dt, (str, bytes, bool)) or np.ndim(dt) != 0:
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     check_positive("dt", dt)
     dt = float(dt)
-    closed, open_loop = _rates(plant, controller, u_limit, batch)
+    closed, open_loop = _rates(plant, controller, u_limit, batch, checked)
     fastest = max(closed, open_loop, 1e-300)
     limit = RK4_STABILITY_LIMIT / fastest
     if dt <= limit * (1 + 1e-12):
@@ -528,12 +536,24 @@ def check_step_size(plant: Model, controller: Any, dt: float, u_limit: Any = Non
     )
 
 
-def _as_limit(u_limit: Any, n_in: int, dtype: Any) -> jax.Array:
+def _host(value: Any, dtype: Any) -> Any:
+    """``value`` as an array of ``dtype``: a concrete value that is not a JAX array stays a numpy
+    array, which the loop's ``jit`` places on the device with its other arguments (an eager
+    ``jnp.asarray``, ``jnp.full`` or ``jnp.broadcast_to`` is a dispatched program of its own, ~0.1-0.2 ms
+    each on a 2-core host); JAX arrays and tracers go through ``jnp.asarray``."""
+    if isinstance(value, jax.Array) or not is_concrete(value):
+        return jnp.asarray(value, dtype=dtype)
+    return np.asarray(value, dtype=dtype)
+
+
+def _as_limit(u_limit: Any, n_in: int, dtype: Any) -> Any:
     if u_limit is None:
-        return jnp.full(n_in, jnp.inf, dtype)
-    if np.ndim(u_limit) == 0:
-        u_limit = jnp.broadcast_to(jnp.asarray(u_limit, dtype=dtype), (n_in,))
-    u_limit = jnp.asarray(u_limit, dtype=dtype)
+        return np.full(n_in, np.inf, dtype)
+    u_limit = _host(u_limit, dtype)
+    if np.ndim(u_limit) == 0 and isinstance(u_limit, np.ndarray):
+        u_limit = np.full(n_in, u_limit, dtype)
+    elif np.ndim(u_limit) == 0:  # a JAX array or a tracer
+        u_limit = jnp.broadcast_to(u_limit, (n_in,))
     check_shape("u_limit", u_limit, (n_in,))
     return u_limit
 
@@ -776,7 +796,7 @@ def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise, 
     if hasattr(controller, "validate"):
         controller.validate(plant)
     reference.validate(n_out)
-    x0 = jnp.zeros(n_x, dtype) if x0 is None else jnp.asarray(x0, dtype=dtype)
+    x0 = np.zeros(n_x, dtype) if x0 is None else jnp.asarray(x0, dtype=dtype)  # zeros: see _host
     check_shape("x0", x0, (n_x,))
     u_limit_given = u_limit  # as given (None or concrete), for the step-size check inside an outer trace
     u_limit = _as_limit(u_limit, n_in, dtype)
@@ -796,10 +816,10 @@ def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise, 
             raise ValueError(f"u_limit must be > 0 per input [V] (+inf: no limit), got {fmt(lim)}")
     if is_concrete(plant, controller, u_limit_given):
         check_model_finite(plant, "the plant")
-        if step:
-            check_step_size(plant, controller, float(dt), u_limit_given)
+        if step:  # the plant and the controller were checked above
+            _check_step_size(plant, controller, float(dt), u_limit_given, checked=True)
 
-    return plant, controller, reference, x0, u_limit, jnp.asarray(dt, dtype=dtype), b_w, noise
+    return plant, controller, reference, x0, u_limit, _host(dt, dtype), b_w, noise
 
 
 def _check_tangents(name: str, tangent: Any, primal: Any, p: int) -> None:

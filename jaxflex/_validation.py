@@ -20,10 +20,18 @@ def is_concrete(*values: Any) -> bool:
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
 
 
+try:  # no transformation active at all: the common eager call, ~1 us instead of a dispatched add
+    from jax._src.core import trace_state_clean as _trace_state_clean
+except ImportError:  # pragma: no cover - a jax without it takes the probe below
+    _trace_state_clean = None
+
+
 def tracing() -> bool:
     """True while a ``jit`` (or another staging transformation) traces the caller: a new array is
     then one of its tracers. Concrete values can still be evaluated there, but only under
     ``jax.ensure_compile_time_eval``, which runs a jitted function operation by operation."""
+    if _trace_state_clean is not None and _trace_state_clean():
+        return False
     zero = np.zeros((), np.float32)  # (jnp.zeros(()) is not staged: a scalar broadcast is folded)
     return isinstance(jax.lax.add(zero, zero), jax.core.Tracer)
 

@@ -1,5 +1,7 @@
 """Closed-loop RK4 integrator and SMC (paper §4–5; README, Model notes 11–12)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -264,3 +266,22 @@ def test_the_step_size_check_is_the_same_compiled_outside_a_trace_and_eager_insi
         rtol=1e-12,
         atol=1e-9,
     )
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_limits_x0_and_dt_given_any_way_give_the_same_run(dtype):
+    """simulate keeps concrete limits, a default x0 and dt as numpy arrays until its jit places them
+    (an eager jnp op is a program of its own): a scalar, a list, a numpy or a JAX array of limits,
+    x0 left out or given as zeros, give the same trajectory to the bit, in float64 and float32."""
+    model = jf.build_model(jf.LinkParams.paper().astype(dtype), n_elements=10)
+    ctrl = jf.DecoupledSMC.build(model, jf.SMCGains.paper(dtype=dtype))
+    y_ref = jnp.asarray([1.1 * np.pi / 4, 0.0, 0.0], dtype)
+    run = functools.partial(jf.simulate, model, ctrl, y_ref, t_final=0.05, dt=1e-4)
+    base = run(u_limit=jnp.asarray([2.3, 2.3, 2.3], dtype), x0=jnp.zeros(6, dtype))
+    assert base.x.dtype == dtype and bool(jnp.any(jnp.abs(base.u[:, 0]) >= 2.3 * (1 - 1e-6)))  # it saturates
+    for u_limit in (2.3, [2.3, 2.3, 2.3], np.full(3, 2.3), np.float64(2.3), jnp.asarray(2.3, dtype)):
+        traj = run(u_limit=u_limit)
+        assert traj.x.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(traj.x), np.asarray(base.x), err_msg=repr(u_limit))
+    free = run()
+    np.testing.assert_array_equal(np.asarray(free.x), np.asarray(run(u_limit=np.inf, x0=np.zeros(6)).x))
