@@ -51,6 +51,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import hashlib
 import math
 import os
 import pathlib
@@ -213,7 +214,7 @@ def machine_info() -> dict[str, Any]:
     except OSError:
         pass
     versions = {"python": platform.python_version(), "jax": jax.__version__, "numpy": np.__version__}
-    for name in ("jaxlib", "scipy", "numba", "control"):
+    for name in ("jaxlib", "scipy", "numba", "control", "diffrax"):
         try:
             versions[name] = __import__(name).__version__
         except ImportError:
@@ -227,7 +228,21 @@ def machine_info() -> dict[str, Any]:
         "jax_backend": jax.default_backend(),
         "jax_devices": [str(d) for d in jax.devices()],
         "x64": bool(jax.config.jax_enable_x64),
+        "benchmarks_sha256": benchmarks_fingerprint(),
     }
+
+
+# The libraries whose loops are the baselines: a change of version changes their code.
+BASELINE_LIBRARIES = ("python", "numpy", "scipy", "numba", "control", "diffrax")
+
+
+def benchmarks_fingerprint() -> str:
+    """SHA-256 of the benchmark code (``benchmarks/*.py``, by name): two runs with the same one ran the
+    same baseline loops, so ``--compare`` can read their spread as the noise of the pair."""
+    digest = hashlib.sha256()
+    for path in sorted(pathlib.Path(__file__).resolve().parent.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
 
 
 def time_call(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, Any]:
@@ -1634,8 +1649,10 @@ def compare_results(old: dict[str, Any], new: dict[str, Any], tolerance: float =
     Returns a JSON-ready dict: ``entries`` (matched, in the new run's order), ``only_old`` and
     ``only_new`` (unmatched entries), ``slower`` (the jaxflex entries more than ``tolerance``
     slower), ``max_jaxflex_ratio``, ``baseline_ratio_range`` (min and max new/old of the other
-    libraries' entries, whose code is the same in both runs: the noise of the pair),
-    ``sizes_match`` and the old run's date, machine load and wall.
+    libraries' entries: the noise of the pair where their code is the same in both runs),
+    ``baseline_code_same`` (the benchmark code's fingerprints equal; ``None``: a run did not record
+    one), ``baseline_versions_changed`` (``"numba 0.60.0 -> 0.61.0"``, ... for the baselines'
+    libraries), ``sizes_match`` and the old run's date, machine load and wall.
     """
     old_entries = {(e["row"], e["batch"], e["name"]): e for e in _flat_entries(old)}
     matched, only_new = [], []
@@ -1661,6 +1678,14 @@ def compare_results(old: dict[str, Any], new: dict[str, Any], tolerance: float =
     # Other libraries' loops run the same code before and after: their spread is the noise of the pair.
     control = [m["ratio"] for m in matched if m["kind"] == "baseline"]
     old_machine = old.get("machine", {})
+    new_machine = new.get("machine", {})
+    sha = (old_machine.get("benchmarks_sha256"), new_machine.get("benchmarks_sha256"))
+    old_v, new_v = old_machine.get("versions") or {}, new_machine.get("versions") or {}
+    changed = [
+        f"{name} {old_v[name]} -> {new_v[name]}"
+        for name in BASELINE_LIBRARIES
+        if name in old_v and name in new_v and old_v[name] != new_v[name]
+    ]
     return {
         "old_date": old.get("date"),
         "old_load_average": [old.get("load_average_start"), old.get("load_average_end")],
@@ -1673,6 +1698,8 @@ def compare_results(old: dict[str, Any], new: dict[str, Any], tolerance: float =
         "only_new": only_new,
         "max_jaxflex_ratio": max(jaxflex_ratios) if jaxflex_ratios else None,
         "baseline_ratio_range": [min(control), max(control)] if control else None,
+        "baseline_code_same": None if None in sha else sha[0] == sha[1],
+        "baseline_versions_changed": changed,
         "slower": [m for m in matched if m["kind"] == "jaxflex" and m["ratio"] > 1.0 + tolerance],
     }
 
@@ -1703,10 +1730,16 @@ def format_comparison(comparison: dict[str, Any]) -> str:
         lines.append(f"old run: {comparison['old_date']}, load average {load[0][0]:.2f} -> {load[1][0]:.2f}")
     spread = comparison["baseline_ratio_range"]
     if spread:
-        lines.append(
-            f"the other libraries' loops (the same code in both runs) moved by {spread[0]:.2f}x to {spread[1]:.2f}x: "
-            "the noise of this pair"
-        )
+        moved = f"the other libraries' loops moved by {spread[0]:.2f}x to {spread[1]:.2f}x"
+        changes = list(comparison.get("baseline_versions_changed") or [])
+        if comparison.get("baseline_code_same") is False:
+            changes.insert(0, "the benchmark code (benchmarks/*.py)")
+        if changes:
+            lines.append(f"{moved}, but their code changed between the runs ({', '.join(changes)}): not only noise")
+        elif comparison.get("baseline_code_same") is None:
+            lines.append(f"{moved}: the noise of this pair if their code is the same (the old run has no fingerprint)")
+        else:
+            lines.append(f"{moved} (the same code in both runs): the noise of this pair")
     if not comparison["sizes_match"]:
         lines.append("warning: the two runs used different sizes (quick / full / custom): ratios are not comparable")
     tol = comparison["tolerance"]
@@ -1770,7 +1803,7 @@ def _run_cli(args: argparse.Namespace) -> int:
         print()
         print(f"against {args.compare}:")
         print(format_comparison(results["comparison"]))
-        (pathlib.Path(args.out) / "comparison.md").write_text(comparison_markdown(results["comparison"]))
+        jf.io.atomic_write_text(pathlib.Path(args.out) / "comparison.md", comparison_markdown(results["comparison"]))
         print(f"wrote {pathlib.Path(args.out) / 'comparison.md'}")
     print(f"wrote {pathlib.Path(args.out) / 'bench.json'}")
     if not results["all_agree"]:

@@ -284,6 +284,34 @@ def test_compare_matches_entries_by_row_batch_and_name():
     ]
 
 
+def test_compare_says_when_the_baselines_code_changed_between_the_runs():
+    """The other libraries' spread is the noise of a pair only when their code is the same: the benchmark
+    files' fingerprint and the baselines' library versions decide what the spread line says."""
+    sha = bench.benchmarks_fingerprint()
+    assert len(sha) == 64 and sha == bench.machine_info()["benchmarks_sha256"]
+
+    def run(median, sha, numba="0.60.0"):
+        entries = [{"name": "numba RK4 loop", "median_s": median, "min_s": median, "kind": "baseline"}]
+        machine = {"benchmarks_sha256": sha, "versions": {"python": "3.11.7", "numba": numba}}
+        return {"sizes": {"label": "quick"}, "machine": machine, "rows": {"single": {"entries": entries}}}
+
+    same = bench.compare_results(run(1.0, sha), run(1.1, sha))
+    assert same["baseline_code_same"] is True and same["baseline_versions_changed"] == []
+    assert "moved by 1.10x to 1.10x (the same code in both runs): the noise of this pair" in bench.format_comparison(
+        same
+    )
+    edited = bench.compare_results(run(1.0, "0" * 64), run(1.1, sha, numba="0.61.0"))
+    assert edited["baseline_code_same"] is False
+    assert edited["baseline_versions_changed"] == ["numba 0.60.0 -> 0.61.0"]
+    text = bench.format_comparison(edited)
+    changed = "but their code changed between the runs (the benchmark code (benchmarks/*.py), numba 0.60.0 -> 0.61.0)"
+    assert changed in text
+    assert "noise of this pair" not in text
+    unknown = bench.compare_results({**run(1.0, sha), "machine": {}}, run(1.1, sha))
+    assert unknown["baseline_code_same"] is None
+    assert "the old run has no fingerprint" in bench.format_comparison(unknown)
+
+
 def test_state_disagreement_is_relative_to_each_state_scale():
     x_ref = np.array([1.0, 1e-6])
     scale = np.array([2.0, 1e-3])
