@@ -26,7 +26,8 @@ from ..argtypes import positive_int, seed
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "montecarlo",
-        help="Monte Carlo robustness of the decoupled SMC over sampled plants (pass rate, statistics, plots)",
+        help="Monte Carlo robustness of a controller over sampled plants (a controller.json; default: the paper's "
+        "decoupled SMC): pass rate, statistics, plots",
         description=__doc__.split("\n\n")[0],
     )
     p.add_argument("--samples", type=positive_int, default=4096, help="number of sampled plants (default 4096)")
