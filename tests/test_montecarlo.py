@@ -400,3 +400,16 @@ def test_robust_memory_bench_measures_one_step(tmp_path, capsys):
     for bad in ("inf", "nan", "-1"):
         assert main(["robust-memory", "--t-final", bad, "--out", str(out)]) == 2
         assert "--t-final must be a finite number > 0" in capsys.readouterr().err
+
+
+def test_slew_time_percentiles_count_unfinished_and_diverged_samples_as_infinitely_late():
+    from tuning.montecarlo.stats import slew_time_percentiles
+
+    done = np.linspace(0.5, 0.7, 19)
+    median = (done[9] + done[10]) / 2  # of 20 samples, one of them later than every finished one
+    # One unfinished slew (inf) in 20 puts p95 on it: None, not the largest float.
+    assert slew_time_percentiles({"slew_time_s": np.append(done, np.inf)}) == [pytest.approx(median), None]
+    assert slew_time_percentiles({"slew_time_s": np.append(done, np.nan)}) == [pytest.approx(median), None]
+    assert slew_time_percentiles({"slew_time_s": np.full(4, np.inf)}) == [None, None]
+    p50, p95 = slew_time_percentiles({"slew_time_s": np.append(done, 0.8)})
+    assert p50 == pytest.approx(median) and 0.7 < p95 < 0.8

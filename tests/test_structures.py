@@ -404,6 +404,14 @@ def test_unit_width_indicators_equal_the_logarithmic_form():
     np.testing.assert_array_equal(tuning.cost._reverse_cummax(v), jax.lax.cummax(v, axis=0, reverse=True))
 
 
+def test_tune_without_a_space_searches_the_structure_space(problem):
+    # The paper's gain_space (eps tied to k / 1000) puts the collocated hub beyond RK4's limit at the main
+    # job's dt: a structure's job without space= searches structure_space, as jaxflex tune does.
+    result = tuning.tune(problem, iterations=1, progress=False)
+    assert result.space.names() == structure_space(problem).names()
+    assert result.n_rejected == 0 and np.isfinite(result.history[0]["cost"])
+
+
 def test_a_slew_of_fixed_duration_tunes_under_jit(problem):
     # Without log_T in the space the reference stays concrete inside the jitted step: the cost
     # reads its fixed joint move then, instead of tracing it.

@@ -176,6 +176,10 @@ def _resolve_space(problem: TuningProblem, space: Any, smc: dict) -> Space:
         if isinstance(space, Space):
             return space
         return Space.build(problem, space)  # a list of leaf paths
+    if not given and _structure_job(problem):
+        from .structures import structure_space  # (structures builds on this package's problem and space)
+
+        return structure_space(problem)
     if smc_gains(problem.controller) is None:
         raise ValueError(
             f"problem.controller ({type(problem.controller).__name__}) has no SMC gains: pass space=, e.g. "
@@ -183,6 +187,16 @@ def _resolve_space(problem: TuningProblem, space: Any, smc: dict) -> Space:
         )
     kwargs = {name: _SMC_DEFAULTS[name] if v is None else v for name, v in smc.items()}
     return gain_space(problem, **kwargs)
+
+
+def _structure_job(problem: TuningProblem) -> bool:
+    """A job of ``tuning.structures`` other than the paper's (``slew_problem``: a collocated, partial or
+    LQR controller, or any named structure on a slew reference), whose space is ``structure_space``: the
+    paper's decoupled and joint-only SMC on a set-point keep ``gain_space``."""
+    ctrl, ref = problem.controller, jf.as_reference(problem.reference)
+    if isinstance(ctrl, (jf.CollocatedSMC, jf.PartialSMC, jf.LQR)):
+        return True
+    return isinstance(ctrl, (jf.DecoupledSMC, jf.JointLinearisedSMC)) and not isinstance(ref, jf.Setpoint)
 
 
 def _check_settings(
@@ -317,8 +331,11 @@ def tune(
     Args:
         problem: the scenario and cost; ``problem.controller`` and ``problem.reference`` are
             the starting point (``tuning.default_problem()``: the paper's SMC gains).
-        space: a ``tuning.space.Space`` or a list of leaf paths (``Space.build``); default
-            for the SMC controllers ``tuning.gain_space(problem, free_lam=..., ...)``.
+        space: a ``tuning.space.Space`` or a list of leaf paths (``Space.build``); default:
+            ``tuning.structure_space(problem)`` for a job of ``tuning.structures`` (a collocated,
+            partial or LQR controller, or any SMC on a slew reference: ``slew_problem``), and
+            ``tuning.gain_space(problem, free_lam=..., ...)`` for the paper's SMC on a set-point
+            (or whenever one of the ``gain_space`` settings below is given).
         iterations: optimiser updates in total (a resumed run counts the earlier ones).
         optimizer: ``"adam"`` (default) or ``"lbfgs"``.
         learning_rate: Adam's initial step in θ units (log units: 0.3 ≈ 35% per step).

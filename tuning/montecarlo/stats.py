@@ -49,7 +49,8 @@ def deviation_columns(deviation: dict[str, np.ndarray]) -> dict[str, np.ndarray]
 def slew_time_percentiles(per_sample: dict[str, np.ndarray], q: tuple[float, ...] = (50, 95)) -> list[float | None]:
     """Percentiles [s] of the slew time over every sample: a diverged (NaN) or unfinished (inf)
     slew counts as infinitely late, and a percentile that falls on one is ``None``."""
-    slew = np.nan_to_num(per_sample["slew_time_s"], nan=np.inf)
+    slew = np.asarray(per_sample["slew_time_s"], dtype=float)
+    slew = np.where(np.isnan(slew), np.inf, slew)  # (np.nan_to_num would also turn inf into the largest float)
     with np.errstate(invalid="ignore"):  # inf - inf between two unfinished samples
         values = np.percentile(slew, q)
     return [float(v) if np.isfinite(v) else None for v in values]
