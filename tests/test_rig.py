@@ -163,6 +163,15 @@ def test_config_refuses_settings_it_would_ignore():
         problem_from_config(cfg, "decoupled", "step")
     with pytest.raises(ValueError, match=r"tuner\.lam_min bound the paper job's gain space"):
         problem_from_config(cfg, "collocated", "quintic")
+    # The slew jobs tune k/eps themselves: the paper's eps rule is not theirs; the LQR has no switching.
+    for key, value in (("eps_rule", "courant"), ("eps_courant", 0.1), ("eps_rate", 5.0)):
+        with pytest.raises(ValueError, match=rf"problem\.{key} tie the paper job's eps to k"):
+            problem_from_config(validate_config({"problem": {key: value}}), "collocated", "quintic")
+    assert problem_from_config(validate_config({"problem": {"eps_rate": 5.0}}), "decoupled", "step").eps_rate == 5.0
+    with pytest.raises(ValueError, match=r"problem\.switching is the sliding mode controllers'"):
+        problem_from_config(validate_config({"problem": {"switching": "sign"}}), "lqr", "quintic")
+    with pytest.raises(ValueError, match=r"problem\.duration_s is the duration of a slew reference"):
+        problem_from_config(validate_config({"problem": {"duration_s": 0.8}}), "decoupled", "step")
     fixed = validate_config({"problem": {"eps_rule": "fixed"}, "initial": {"eps": [0.01, 1e-4, 1e-5]}})
     gains = problem_from_config(fixed, "decoupled", "step").controller.gains
     np.testing.assert_array_equal(gains.eps, [0.01, 1e-4, 1e-5])

@@ -266,6 +266,11 @@ def problem_from_config(cfg: dict, structure: str | None = None, reference: str 
     p, c, lim = cfg["problem"], cfg["cost"], cfg["limits"]
     structure = p["controller"] if structure is None else structure
     reference = p["reference"] if reference is None else reference
+    if reference == "step" and "problem.duration_s" in cfg.get("given", set()):
+        raise ValueError(
+            "config: problem.duration_s is the duration of a slew reference; a step (set-point) has none: "
+            f"remove it, or choose problem.reference from {[r for r in REFERENCES if r != 'step']}"
+        )
     if not is_paper_job(structure, reference):
         return _slew_problem_from_config(cfg, structure, reference)
     _check_start_in_bounds(cfg)
@@ -328,6 +333,18 @@ def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> Tuni
         raise ValueError(
             f"config: {', '.join(paper_only)} bound the paper job's gain space; the {structure} controller on a "
             f"{reference} reference searches its own (tuning.structures.structure_space): remove them"
+        )
+    eps_keys = sorted(k for k in given if k in ("problem.eps_rule", "problem.eps_rate", "problem.eps_courant"))
+    if eps_keys:
+        raise ValueError(
+            f"config: {', '.join(eps_keys)} tie the paper job's eps to k; the {structure} controller on a "
+            f"{reference} reference tunes each channel's switching rate k/eps itself "
+            "(tuning.structures.structure_space): remove them"
+        )
+    if structure == "lqr" and "problem.switching" in given:
+        raise ValueError(
+            "config: problem.switching is the sliding mode controllers' switching function; the lqr controller "
+            "has none: remove it, or choose another problem.controller"
         )
     if any(float(v) != 0.0 for v in p["modal_setpoints_mm"]):
         raise ValueError("config: problem.modal_setpoints_mm must be zero for a slew job (the slew ends at rest)")
