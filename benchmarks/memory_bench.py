@@ -49,6 +49,22 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _check_problem(args: argparse.Namespace, gains: dict) -> None:
+    """The child's problem (the paper's job at --t-final and --dt, saturated) built here first, so that a
+    step RK4 cannot take or a horizon the problem refuses is an input error, before any child runs."""
+    import jaxflex as jf
+    import tuning
+
+    try:
+        controller_gains = jf.SMCGains.create(gains["lam"], gains["k"], gains["eps"])
+        problem = tuning.default_problem(t_final=args.t_final, dt=args.dt, saturate=True, gains=controller_gains)
+        jf.check_step_size(problem.model, problem.controller, args.dt, problem.limits)
+    except ValueError as exc:
+        rates = " (the gains switch at k/eps = 1000-1390 1/s: use --dt <= 1e-3 s, the default)"
+        hint = rates if "eps" in str(exc) else ""
+        raise ValueError(f"robust-memory --t-final {args.t_final:g} --dt {args.dt:g}: {exc}{hint}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     import jaxflex as jf
 
@@ -62,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     # The nominal-tuned gains of `jaxflex tune` (README): a realistic point to take a step at.
     gains = {"lam": [0.3248, 10.0, 10.0], "k": [0.01844, 0.1, 0.01]}
     gains["eps"] = [gains["k"][0] / 1390.0, gains["k"][1] / 1000.0, gains["k"][2] / 1000.0]
+    _check_problem(args, gains)
     rows = []
     checkpoints = [True] + ([False] if args.no_checkpoint else [])
     env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))

@@ -612,6 +612,6 @@ def plot(result: dict[str, Any], path: str | pathlib.Path) -> pathlib.Path:
     fig.tight_layout()
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    jf.io.atomic_savefig(fig, path, dpi=120)
     plt.close(fig)
     return path

@@ -400,6 +400,10 @@ def test_robust_memory_bench_measures_one_step(tmp_path, capsys):
     for bad in ("inf", "nan", "-1"):
         assert main(["robust-memory", "--t-final", bad, "--out", str(out)]) == 2
         assert "--t-final must be a finite number > 0" in capsys.readouterr().err
+    # A step the problem refuses is an input error before any child process runs (no robust_memory.json).
+    assert main(["robust-memory", "--t-final", "2", "--dt", "1", "--out", str(tmp_path / "big-dt")]) == 2
+    assert "--dt 1: problem.eps_rate must lie in (0, 1.39]" in capsys.readouterr().err
+    assert not (tmp_path / "big-dt").exists()
 
 
 def test_slew_time_percentiles_count_unfinished_and_diverged_samples_as_infinitely_late():
