@@ -30,7 +30,15 @@ import numpy as np
 
 from ._recorders import Recorder, Store
 from ._trajectory import Trajectory
-from ._validation import check_model_finite, check_positive, check_shape, fmt, is_concrete, tracing
+from ._validation import (
+    check_model_finite,
+    check_numeric,
+    check_positive,
+    check_shape,
+    fmt,
+    is_concrete,
+    tracing,
+)
 from .plant import Model
 from .references import Reference, Setpoint, as_reference
 
@@ -59,12 +67,24 @@ class SensorNoise:
 
     @classmethod
     def create(cls, key: jax.Array, std: Any) -> SensorNoise:
+        """The noise of PRNG ``key`` (a typed key or its uint32 key data) with standard deviations
+        ``std`` (finite and >= 0 per state; checked when concrete)."""
+        check_numeric("noise.std", std)
+        _check_std(std)
         data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
         return cls(key_data=jnp.asarray(data), std=jnp.asarray(std))
 
     def at(self, i: jax.Array, shape: tuple[int, ...], dtype: Any) -> jax.Array:
         key = jax.random.wrap_key_data(self.key_data)
         return self.std * jax.random.normal(jax.random.fold_in(key, i), shape, dtype)
+
+
+def _check_std(std: Any) -> None:
+    """A noise's standard deviations: finite and >= 0 (concrete values only)."""
+    if is_concrete(std):
+        arr = np.asarray(std, dtype=float)
+        if not np.all(np.isfinite(arr) & (arr >= 0)):
+            raise ValueError(f"noise.std must be finite and >= 0 per state [rad, m, rad/s, m/s], got {fmt(std)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -636,8 +656,8 @@ def simulate(
 
 def _leaf_flags(name: str, tree: Any, axes: Any) -> tuple[bool, ...]:
     """One flag per leaf of ``tree``: whether ``axes`` (0 / None, a pytree prefix of ``tree``) batches it."""
-    if axes is None or axes == 0:
-        return tuple(axes == 0 for _ in jax.tree_util.tree_leaves(tree))
+    if axes is None or _is_axis(axes):
+        return tuple(axes is not None for _ in jax.tree_util.tree_leaves(tree))
     try:
         full = jax.tree_util.tree_map(
             lambda a, sub: jax.tree_util.tree_map(lambda _: a, sub), axes, tree, is_leaf=lambda a: a is None
@@ -646,10 +666,27 @@ def _leaf_flags(name: str, tree: Any, axes: Any) -> tuple[bool, ...]:
         raise ValueError(
             f"{name}: the axes must be 0, None or a pytree prefix of the {name} with 0/None leaves ({err})"
         ) from None
-    flags = jax.tree_util.tree_leaves(full, is_leaf=lambda a: a is None)
-    if any(f not in (0, None) for f in flags):
-        raise ValueError(f"{name}: every batch axis must be 0 (the leading axis) or None (shared), got {axes!r}")
-    return tuple(f == 0 for f in flags)
+    paths = jax.tree_util.tree_flatten_with_path(full, is_leaf=lambda a: a is None)[0]
+    for path, f in paths:
+        if f is None or _is_axis(f):
+            continue
+        where = jax.tree_util.keystr(path) or "(the root)"
+        got = (
+            f"an array of shape {tuple(np.shape(f))}"
+            if isinstance(f, (jax.Array, np.ndarray)) and np.ndim(f)
+            else f"{f!r} ({type(f).__name__})"
+        )
+        raise ValueError(
+            f"{name}: axes leaf {where} is {got}, not a batch axis: every leaf of the axes must be 0 (an int: "
+            "batched along its leading axis) or None (shared), e.g. ctrl.replace(gains=SMCGains(0, 0, 0), "
+            'feedback=None, G=None) batches the gains alone (README, "Batches of controllers")'
+        )
+    return tuple(f is not None for _, f in paths)
+
+
+def _is_axis(value: Any) -> bool:
+    """``value`` is the batch axis 0 (an int, not a bool or an array)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) and value == 0
 
 
 def _batch_size(name: str, tree: Any, flags: tuple[bool, ...], sizes: dict[str, int]) -> None:
@@ -658,6 +695,32 @@ def _batch_size(name: str, tree: Any, flags: tuple[bool, ...], sizes: dict[str, 
             if jnp.ndim(leaf) < 1:
                 raise ValueError(f"{name}: a batched leaf needs a leading batch axis, got a scalar")
             sizes.setdefault(f"{name} (leaf of shape {jnp.shape(leaf)})", int(jnp.shape(leaf)[0]))
+
+
+def _check_batched_gains(controllers: Any, flags: tuple[bool, ...], size: int) -> None:
+    """What each controller's ``validate`` checks of its ``SMCGains`` (finite and > 0), over every
+    element of the batch at once: ``simulate_batch`` runs the controller's own ``validate`` on its
+    first element only (the shapes and the structure are every element's). Concrete leaves only."""
+    from .controllers import SMCGains
+
+    gains_ids = {}
+    for path, node in jax.tree_util.tree_flatten_with_path(controllers, is_leaf=lambda n: isinstance(n, SMCGains))[0]:
+        if isinstance(node, SMCGains):
+            prefix = jax.tree_util.keystr(path).lstrip(".")
+            gains_ids.update({id(getattr(node, f)): f"{prefix}.{f}" for f in ("lam", "k", "eps")})
+    for leaf, batched in zip(jax.tree_util.tree_leaves(controllers), flags):
+        name = gains_ids.get(id(leaf))
+        if name is None or not is_concrete(leaf):
+            continue
+        arr = np.asarray(leaf, dtype=float)
+        bad = ~(np.isfinite(arr) & (arr > 0))  # NaN: bad
+        if not np.any(bad):
+            continue
+        if not batched:  # shared: as the first element's validate says it
+            check_positive(name, arr)
+        j = int(np.argmax(np.any(bad.reshape(bad.shape[0], -1), axis=1)))
+        what = "finite" if not np.all(np.isfinite(arr[j])) else "> 0"
+        raise ValueError(f"{name} must be {what} in every batch element: element {j} (of {size}) has {fmt(arr[j])}")
 
 
 def _element(tree: Any, flags: tuple[bool, ...], j: int) -> Any:
@@ -743,6 +806,7 @@ def simulate_batch(
     x0_one = None if x0 is None else (jnp.asarray(x0)[0] if x0_batched else x0)
     # One trajectory's checks (types, shapes, the plant), the step size then for the whole batch.
     args = _prepare(plant, first, _element(reference, r_flags, 0), dt, x0_one, u_limit, disturbance, noise, step=False)
+    _check_batched_gains(controllers, c_flags, size)
     if is_concrete(plant, controllers, u_limit):
         check_step_size(plant, _stacked(controllers, c_flags, size), float(dt), u_limit, batch=True)
     if x0_batched:
@@ -802,11 +866,17 @@ def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise, 
     u_limit = _as_limit(u_limit, n_in, dtype)
     b_w = None
     if disturbance is not None:
+        check_numeric("disturbance", disturbance)
         w = jnp.asarray(disturbance, dtype=dtype)
         check_shape("disturbance", w, (n_x // 2,))
+        if is_concrete(w) and not np.all(np.isfinite(np.asarray(w))):
+            raise ValueError(
+                f"disturbance must be finite [N m on theta, N on each a_i], shape ({n_x // 2},), got {fmt(w)}"
+            )
         b_w = jnp.concatenate([jnp.zeros(n_x // 2, dtype), jnp.linalg.solve(plant.M, w)])
     if noise is not None:
         check_shape("noise.std", noise.std, (n_x,))
+        _check_std(noise.std)
     if is_concrete(x0, u_limit):
         if not np.all(np.isfinite(np.asarray(x0))):
             raise ValueError(f"x0 must be finite, got {fmt(x0)}")

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._trajectory import Trajectory
-from ._validation import is_concrete, tracing
+from ._validation import check_numeric, check_shape, fmt, is_concrete, tracing
 
 
 @jax.tree_util.register_dataclass
@@ -216,21 +216,44 @@ class Spec:
     settle_tol: float = 0.01
     tip_tol_m: float | None = 1e-4
 
+    def __post_init__(self) -> None:
+        """The criteria that need no problem, checked at construction (concrete values only;
+        ``resolved`` checks the rest against the problem's inputs and horizon)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in values.items():
+            if value is not None:
+                check_numeric(f"Spec.{name}", value)
+        if not is_concrete(values):
+            return
+        if self.u_limit_V is not None:
+            limits = np.asarray(self.u_limit_V, dtype=float)
+            if limits.ndim > 1 or limits.size == 0 or not np.all(np.isfinite(limits) & (limits > 0)):
+                raise ValueError(f"Spec.u_limit_V must be finite and > 0 per input [V], got {fmt(limits)}")
+        if self.settle_time_s is not None:
+            check_shape("Spec.settle_time_s", self.settle_time_s, ())
+            if not (math.isfinite(self.settle_time_s) and self.settle_time_s > 0):
+                raise ValueError(f"Spec.settle_time_s must be None or finite and > 0 [s], got {self.settle_time_s!r}")
+        for name in ("max_modal_tip_m", "settle_tol", *(() if self.tip_tol_m is None else ("tip_tol_m",))):
+            check_shape(f"Spec.{name}", values[name], ())
+        if not (math.isfinite(self.max_modal_tip_m) and self.max_modal_tip_m > 0):
+            raise ValueError(f"Spec.max_modal_tip_m must be finite and > 0 [m], got {self.max_modal_tip_m!r}")
+        if not (0 < self.settle_tol <= 0.5):  # NaN: refused
+            raise ValueError(f"Spec.settle_tol must lie in (0, 0.5] (a fraction of the slew), got {self.settle_tol!r}")
+        if self.tip_tol_m is not None and not (math.isfinite(self.tip_tol_m) and self.tip_tol_m > 0):
+            raise ValueError(f"Spec.tip_tol_m must be None or finite and > 0 [m], got {self.tip_tol_m!r}")
+
     def resolved(self, u_limit: Any, t_final: float) -> Spec:
         """This spec with ``u_limit_V`` filled in from ``u_limit`` (per input) and checked."""
         n_in = int(np.size(u_limit))
         limits = u_limit if self.u_limit_V is None else self.u_limit_V
-        limits = np.broadcast_to(np.asarray(limits, dtype=float), (n_in,))
+        limits = np.asarray(limits, dtype=float)
+        if limits.ndim and limits.shape not in ((1,), (n_in,)):
+            raise ValueError(f"Spec.u_limit_V must hold one limit per input ({n_in}) [V], got {fmt(limits)}")
+        limits = np.broadcast_to(limits, (n_in,))
         if not np.all(np.isfinite(limits)) or np.any(limits <= 0):
             raise ValueError(f"Spec.u_limit_V must be finite and > 0 per input, got {limits.tolist()}")
         if self.settle_time_s is not None and not (0 < self.settle_time_s <= t_final):
             raise ValueError(f"Spec.settle_time_s = {self.settle_time_s!r} must lie in (0, t_final = {t_final:g}] s")
-        if not (math.isfinite(self.max_modal_tip_m) and self.max_modal_tip_m > 0):
-            raise ValueError(f"Spec.max_modal_tip_m must be finite and > 0, got {self.max_modal_tip_m!r}")
-        if not (0 < self.settle_tol <= 0.5):
-            raise ValueError(f"Spec.settle_tol must lie in (0, 0.5], got {self.settle_tol!r}")
-        if self.tip_tol_m is not None and not (math.isfinite(self.tip_tol_m) and self.tip_tol_m > 0):
-            raise ValueError(f"Spec.tip_tol_m must be None or finite and > 0 [m], got {self.tip_tol_m!r}")
         return dataclasses.replace(self, u_limit_V=tuple(float(v) for v in limits))
 
     def settle_max(self, t_final: float) -> float:

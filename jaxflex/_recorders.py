@@ -19,9 +19,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._metrics import Metrics
 from ._trajectory import Trajectory
+from ._validation import check_numeric, check_range, fmt, is_concrete
 
 
 class Recorder:
@@ -93,6 +95,22 @@ class RunningMetrics(Recorder):
     explode_m: float = math.inf
     every: None = None
     tip_tol_m: float = 1e-4
+
+    def __post_init__(self) -> None:
+        # Concrete values only: a traced band is the caller's (a recorder is static in simulate).
+        for name in ("tol", "explode_m", "tip_tol_m"):
+            check_numeric(f"RunningMetrics.{name}", getattr(self, name))
+        if self.every is not None:
+            raise ValueError(f"RunningMetrics.every must be None (it emits nothing), got {self.every!r}")
+        if not is_concrete(self.tol, self.explode_m, self.tip_tol_m):
+            return
+        check_range("RunningMetrics.tol (a fraction of the slew)", self.tol, 0.0, 0.5, lo_open=True)
+        explode = np.asarray(self.explode_m, dtype=float)
+        if np.any(np.isnan(explode) | (explode <= 0)):
+            raise ValueError(f"RunningMetrics.explode_m must be > 0 [m] (inf: no bound), got {fmt(explode)}")
+        tip = np.asarray(self.tip_tol_m, dtype=float)
+        if not np.all(np.isfinite(tip) & (tip > 0)):
+            raise ValueError(f"RunningMetrics.tip_tol_m must be finite and > 0 [m], got {fmt(tip)}")
 
     def _band(self, loop: Any) -> tuple[jax.Array, jax.Array]:
         """(band, r_1(T)): the joint's settling band [m] and its final target [m]."""

@@ -83,6 +83,31 @@ def check_shape(name: str, value: Any, shape: tuple[int, ...]) -> None:
         raise ValueError(f"{name} must have shape {tuple(shape)}, got shape {got}")
 
 
+def check_numeric(name: str, value: Any) -> None:
+    """Raise ``TypeError`` unless ``value`` is a real number or an array of them (int or float:
+    not a string, a bool, a complex number or an object). Works on tracers (their dtype)."""
+    dtype = getattr(value, "dtype", None)
+    if dtype is None:
+        if isinstance(value, (str, bytes)):
+            raise TypeError(f"{name} must be a real number or an array of them, got the string {value!r}")
+        try:
+            dtype = np.asarray(value).dtype
+        except (TypeError, ValueError):  # ragged nesting
+            raise TypeError(f"{name} must be a real number or an array of them, got {value!r}") from None
+    if np.dtype(dtype).kind not in "iuf" and not jax.dtypes.issubdtype(dtype, np.floating):
+        scalar = np.ndim(value) == 0 and not isinstance(value, jax.core.Tracer)
+        kinds = {"U": "strings", "S": "strings", "O": "objects", "b": "bools", "c": "complex numbers"}
+        shown = repr(value) if scalar else f"an array of {kinds.get(np.dtype(dtype).kind, np.dtype(dtype).name)}"
+        raise TypeError(f"{name} must be a real number or an array of them (int or float), got {shown}")
+
+
+def check_bool(name: str, value: Any) -> None:
+    """Raise ``TypeError`` unless ``value`` is a bool (``True``/``False`` or a numpy bool): a string
+    such as ``"no"`` would otherwise count as true."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+
+
 def check_model_finite(model: Any, who: str = "the model", fields: tuple[str, ...] = ("A", "B", "C")) -> None:
     """Raise unless the model's state-space matrices are finite (concrete values only).
 

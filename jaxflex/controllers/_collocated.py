@@ -41,8 +41,25 @@ def _dtype(model: Model) -> Any:
     return jnp.result_type(model.A)
 
 
-def _gains(gains: SMCGains | None, default: SMCGains, n: int, dtype: Any) -> SMCGains:
-    """``gains`` (or ``default``) in ``dtype``, cut to their first ``n`` channels."""
+#: What ``CollocatedSMC``'s gains are, said when their shape is wrong.
+_JOINT_ONLY = (
+    "CollocatedSMC controls the joint alone: lam, k and eps of one channel, shape (1,) (PartialSMC takes one "
+    "channel per output)"
+)
+
+
+def _gains(gains: SMCGains | None, default: SMCGains, n: int, dtype: Any, n_outputs: int) -> SMCGains:
+    """``gains`` (or ``default``) in ``dtype``, cut to their first ``n`` channels: gains of ``n``
+    channels or of all ``n_outputs`` (a full set, e.g. ``SMCGains.paper()``); any other number of
+    channels is refused (it is neither)."""
+    if gains is not None:
+        for name in ("lam", "k", "eps"):
+            shape = np.shape(getattr(gains, name))
+            if shape[-1:] not in ((), (n,), (n_outputs,)):
+                raise ValueError(
+                    f"gains.{name} must have shape ({n},), the joint's channel (or ({n_outputs},), one entry per "
+                    f"output, of which the joint's is used), got shape {shape}: CollocatedSMC controls the joint alone"
+                )
     gains = default if gains is None else gains
     return jax.tree_util.tree_map(lambda g: jnp.atleast_1d(jnp.asarray(g, dtype=dtype))[..., :n], gains)
 
@@ -92,14 +109,14 @@ class CollocatedSMC(Controller):
 
     @classmethod
     def build(cls, model: Model, gains: SMCGains | None = None, switching: str = "tanh") -> CollocatedSMC:
-        """The collocated controller of ``model``; ``gains`` of one channel, cut to the joint's
-        if longer (default λ = 5 1/s, k = 5 m/s², ε = 1 m/s: λ and k/ε of 5 1/s, slow enough for
-        RK4 at dt = 1 ms, since the hub's light inertia amplifies the loop gain ~115×, README,
-        Model notes 14)."""
+        """The collocated controller of ``model``; ``gains`` of one channel, or of every output
+        (the joint's is taken; another number of channels is refused). Default λ = 5 1/s,
+        k = 5 m/s², ε = 1 m/s: λ and k/ε of 5 1/s, slow enough for RK4 at dt = 1 ms, since the
+        hub's light inertia amplifies the loop gain ~115× (README, Model notes 14)."""
         if switching not in SWITCHING:
             raise ValueError(f"switching must be one of {SWITCHING}, got {switching!r}")
         dtype = _dtype(model)
-        gains = _gains(gains, SMCGains.create(5.0, 5.0, 1.0, dtype=dtype), 1, dtype)
+        gains = _gains(gains, SMCGains.create(5.0, 5.0, 1.0, dtype=dtype), 1, dtype, model.n_outputs)
         j_r, b_m, k_m = _rigid(model)
         return cls(gains, j_r, b_m, k_m, jnp.asarray(model.length, dtype), model.n_inputs, switching)
 
@@ -129,7 +146,7 @@ class CollocatedSMC(Controller):
     def validate(self, plant: Model) -> None:
         if self.n_inputs != plant.n_inputs:
             raise ValueError(f"controller.n_inputs = {self.n_inputs} must equal the plant's {plant.n_inputs} inputs")
-        self.gains.validate(1)
+        self.gains.validate(1, channels=_JOINT_ONLY)
         for name in ("inertia", "motor_constant", "length"):
             value = getattr(self, name)
             check_shape(f"controller.{name}", value, ())

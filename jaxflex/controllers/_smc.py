@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_positive, check_shape, is_concrete
+from .._validation import check_numeric, check_positive, check_shape, is_concrete
 
 SWITCHING = ("sign", "tanh", "sat", "smooth")
 
@@ -75,17 +75,33 @@ class SMCGains:
         e.g. shape (n_sets, n_channels), give a batch of gain sets for ``jax.vmap``.
         """
         dtype = dtype or jnp.result_type(float)
+        for name, g in (("lam", lam), ("k", k), ("eps", eps)):
+            check_numeric(f"gains.{name}", g)
+        shapes = {name: tuple(np.shape(g)) for name, g in (("lam", lam), ("k", k), ("eps", eps))}
+        try:
+            shape = np.broadcast_shapes(*shapes.values())
+        except ValueError:
+            listed = ", ".join(f"{name} {s}" for name, s in shapes.items())
+            raise ValueError(
+                f"SMCGains.create: lam, k and eps must have the same shape, one entry per channel (a scalar is "
+                f"used for every channel), got shapes {listed}"
+            ) from None
         arrays = [jnp.asarray(g, dtype=dtype) for g in (lam, k, eps)]
-        shape = jnp.broadcast_shapes(*(a.shape for a in arrays))
         if not shape:
             shape = (1,)
         return cls(*(jnp.broadcast_to(a, shape) for a in arrays))
 
-    def validate(self, n_channels: int | None = None) -> None:
-        """Raise ``ValueError`` for wrong shapes or non-positive / non-finite gains."""
+    def validate(self, n_channels: int | None = None, *, channels: str | None = None) -> None:
+        """Raise ``ValueError`` for wrong shapes or non-positive / non-finite gains (``channels``:
+        what the ``n_channels`` entries are, said when a shape is wrong)."""
         if n_channels is not None:
             for name in ("lam", "k", "eps"):
-                check_shape(f"gains.{name}", getattr(self, name), (n_channels,))
+                try:
+                    check_shape(f"gains.{name}", getattr(self, name), (n_channels,))
+                except ValueError as err:
+                    if channels is None:
+                        raise
+                    raise ValueError(f"{err}: {channels}") from None
         if is_concrete(self):
             for name in ("lam", "k", "eps"):
                 check_positive(f"gains.{name}", getattr(self, name))

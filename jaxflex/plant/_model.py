@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_shape
+from .._validation import check_bool, check_numeric, check_shape, fmt, is_concrete, tracing
 from . import _fem
 from ._params import LinkParams
 
@@ -133,8 +133,11 @@ def build_model(
         >>> model.omega  # rad/s, about [84.86, 531.83]
     """
     check_sizes(n_elements, n_modes)
+    check_bool("pzt_cross_stiffness", pzt_cross_stiffness)
     if not isinstance(params, LinkParams):
         raise TypeError(f"params must be a LinkParams, got {type(params).__name__}")
+    for field in dataclasses.fields(params):  # (a string or a bool array would pass the shape checks)
+        check_numeric(f"LinkParams.{field.name}", getattr(params, field.name))
     check_shape("LinkParams.xi", params.xi, (n_modes,))
     n_p = np.shape(params.r_s)[-1] if np.ndim(params.r_s) == 1 else None
     if n_p is None:
@@ -151,10 +154,29 @@ def build_model(
     # Whenever float64 is available the model is still computed in it and cast back to
     # ``dtype``: the decoupling gains downstream span ~15 orders of magnitude.
     work = jnp.float64 if jax.config.jax_enable_x64 else dtype
-    model = _build(params.astype(work), n_elements, n_modes, pzt_cross_stiffness)
+    model = _build(params.astype(work), n_elements, n_modes, bool(pzt_cross_stiffness))
     if work != dtype:
         model = jax.tree_util.tree_map(lambda a: a.astype(dtype), model)
+    _check_finite_model(model, params)
     return model
+
+
+def _check_finite_model(model: Model, params: LinkParams) -> None:
+    """Raise ``ValueError`` if the built matrices are not finite (concrete values only): parameters
+    that each pass ``LinkParams.validate`` can still make a singular or overflowing FEM problem
+    (rho = 1e-300 kg/m^3: a mass matrix of subnormal numbers), which would end in NaN trajectories
+    or in an eigensolver's error naming none of them."""
+    fields = ("M", "K", "Kp", "H", "f", "omega", "A", "B")
+    if not is_concrete(model) or tracing():
+        return
+    bad = [name for name in fields if not np.all(np.isfinite(np.asarray(getattr(model, name))))]
+    if bad:
+        named = ", ".join(f"{name} = {fmt(getattr(params, name))}" for name in ("rho", "S", "E", "I", "L", "J_m"))
+        raise ValueError(
+            f"build_model: the model's {', '.join(bad)} hold non-finite values: the parameters make a singular or "
+            f"overflowing mass or stiffness matrix (mass per length rho S = {fmt(params.rho * params.S)} kg/m, "
+            f"stiffness E I = {fmt(params.E * params.I)} N m^2; LinkParams {named}): use physical magnitudes"
+        )
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))

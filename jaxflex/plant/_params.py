@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validation import check_finite, check_positive, check_range, fmt, is_concrete
+from .._validation import check_finite, check_numeric, check_positive, check_range, fmt, is_concrete
 
 # Extra patch positions used by ``LinkParams.paper(n_modes=3 or 4)``. The paper has two
 # patches (Table 2.3); a third and fourth are jaxflex's choice, placed where the third
@@ -70,6 +70,14 @@ class LinkParams:
     sgn_zc: jax.Array
     r_s: jax.Array
     r_e: jax.Array
+
+    def __post_init__(self) -> None:
+        # A string would pass every later check (numpy reads "69e9" as a number): refuse it here.
+        # Only strings: JAX rebuilds this pytree with tracers, None, bools or sentinels as leaves.
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, (str, bytes)):
+                raise TypeError(f"LinkParams.{field.name} must be a number or an array of numbers, got {value!r}")
 
     @property
     def t_b(self) -> jax.Array:
@@ -147,11 +155,14 @@ class LinkParams:
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), self)
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the first non-finite or non-physical field.
+        """Raise ``ValueError`` naming the first non-finite or non-physical field (``TypeError``
+        for a field that is not a real number or an array of them).
 
         Works on a single parameter set and on a batch (leading axis on every field).
         Does nothing under tracing, where values are unknown.
         """
+        for field in dataclasses.fields(self):
+            check_numeric(f"LinkParams.{field.name}", getattr(self, field.name))
         if not is_concrete(self):
             return
         n_p = np.shape(self.r_s)[-1] if np.ndim(self.r_s) else 0

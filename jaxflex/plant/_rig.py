@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import io
+from .._validation import check_bool
 from ._model import MAX_ELEMENTS, build_model, check_sizes
 from ._params import LinkParams
 
@@ -120,7 +121,9 @@ class Rig:
         if not isinstance(self.params, LinkParams):
             raise TypeError(f"Rig.params must be a jaxflex.LinkParams, got {type(self.params).__name__}")
         check_sizes(self.n_elements, self.n_modes)
+        check_bool("Rig.pzt_cross_stiffness", self.pzt_cross_stiffness)
         object.__setattr__(self, "n_elements", int(self.n_elements))
+        object.__setattr__(self, "pzt_cross_stiffness", bool(self.pzt_cross_stiffness))
 
     @property
     def n_modes(self) -> int:
