@@ -117,6 +117,18 @@ def test_sweep_refuses_a_tune_of_another_horizon(capsys, tmp_path, tiny):
     assert rc == 2
     assert "was tuned with a horizon of 10 s and the sweep's is 0.05 s" in err
     assert "problem.t_final = 10" in err and not (tmp_path / "out" / "comparison.json").exists()
+    # A tune of another job (the main job's collocated SMC on a quintic slew) is named before the sweep runs;
+    # so is a summary without tuned gains.
+    for summary, message in (
+        ({"structure": "collocated", "reference": "quintic"}, "tuned the collocated controller on a quintic"),
+        ({"tuned": {}}, "summary.json holds no tuned SMC gains"),
+    ):
+        job = {"t_final": 0.05, "dt": 1e-3, "structure": "decoupled", "reference": "step", "tuned": {"gains": gains}}
+        (tuned / "summary.json").write_text(json.dumps({**job, **summary}))
+        argv = ["sweep", "--config", tiny, "--out", tmp_path / "out", "--tuned", tuned, *SWEEP_GRID]
+        rc, out, err = _run(capsys, argv)
+        assert rc == 2 and message in err, err
+        assert "closed-loop simulations" not in out and not (tmp_path / "out" / "comparison.json").exists()
 
 
 def test_sweep_with_a_baseline_needs_a_seed(capsys, tmp_path, tiny):
@@ -324,9 +336,9 @@ OPTIONS = {
     "tune": (
         ["--config", "TINY", "--quiet"],
         {
-            "--iterations": ([*BAD_COUNT[:-4], "1.5", "-3"], ["0", "1"]),
+            "--iterations": ([*BAD_COUNT[:-4], "1.5", "-3", "0"], ["1"]),  # 0: no step and nothing to resume
             "--robust": (BAD_COUNT, []),
-            "--seed": ([*BAD_COUNT[:-4], "9223372036854775808", "-2"], []),
+            "--seed": ([*BAD_COUNT[:-4], "9223372036854775808", "-2"], ["3"]),  # without --robust: refused
             "--holdout-seed": (BAD_COUNT, ["5"]),  # without --robust: refused
             "--cvar-alpha": ([*BAD_FLOAT, "1", "0.5"], []),
             "--chunk-size": (BAD_COUNT, ["2"]),  # without --robust: refused
@@ -366,7 +378,7 @@ OPTIONS = {
             "--batch-size": (BAD_COUNT, []),
             "--tip-deflection-mm": (BAD_FLOAT, ["0.1"]),
             "--disturbance-nm": (BAD_FLOAT, ["0"]),
-            "--max-modal-tip-mm": (BAD_FLOAT, []),
+            "--max-modal-tip-mm": ([*BAD_FLOAT, "0"], []),
             "--tip-tol-mm": (BAD_FLOAT, []),
             "--settle-time": ([*BAD_FLOAT, "0", "100"], []),
             "--scale": (BAD_FLOAT, []),
@@ -390,7 +402,7 @@ OPTIONS = {
     "bench": ([], {"--cpu-devices": (BAD_COUNT, []), "--rows": (["bogus", ","], [])}),
 }
 COMMANDS = sorted(OPTIONS)
-REFUSED_ALONE = ("--holdout-seed", "--chunk-size", "--scale")  # tune: only with --robust N
+REFUSED_ALONE = ("--seed", "--holdout-seed", "--chunk-size", "--scale")  # tune: only with --robust N
 # What a message may call an option instead of its --name (a config key, a function argument).
 ALIASES = {"--t-final": ("t_final",), "--dt": ("dt",), "--rows": ("rows", "row")}
 

@@ -695,7 +695,9 @@ def test_cli_tune_robust_default_risk_is_the_soft_failure_rate(tmp_path, capsys)
 def test_cli_tune_robust_options_are_checked(tmp_path, capsys):
     out = tmp_path / "x"
     assert main(["tune", "--out", str(out), "--risk", "cvar"]) == 2
-    assert "only apply with --robust" in capsys.readouterr().err
+    assert "--risk applies only with --robust N" in capsys.readouterr().err
+    assert main(["tune", "--out", str(out), "--seed", "3", "--holdout", "8"]) == 2  # a seed of no plants
+    assert "--seed, --holdout apply only with --robust N" in capsys.readouterr().err
     assert main(["tune", "--out", str(out), "--robust", "2", "--cvar-alpha", "0.5"]) == 2
     assert "--cvar-alpha needs --risk cvar" in capsys.readouterr().err
     assert main(["tune", "--out", str(out), "--robust", "2", "--risk", "cvar", "--cvar-alpha", "1.5"]) == 2
@@ -703,7 +705,7 @@ def test_cli_tune_robust_options_are_checked(tmp_path, capsys):
     assert main(["tune", "--out", str(out), "--robust", "2", "--holdout-seed", "0"]) == 2
     assert "--holdout-seed must differ" in capsys.readouterr().err
     assert main(["tune", "--out", str(out), "--uncertainty", "structural"]) == 2
-    assert "--uncertainty only apply with --robust" in capsys.readouterr().err
+    assert "--uncertainty applies only with --robust" in capsys.readouterr().err
     assert main(["tune", "--out", str(out), "--robust", "2", "--spread", "d31"]) == 2
     assert "--spread expects NAME=VALUE" in capsys.readouterr().err
     assert main(["tune", "--out", str(out), "--robust", "2", "--spread", "Young=0.1"]) == 2

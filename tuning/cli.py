@@ -116,17 +116,19 @@ def _print_at_bounds(at_bounds: list[dict], problem, paper: bool, which: str = "
 
 def _check_robust_args(args: argparse.Namespace) -> None:
     """Refuse robust-tuning options that make no sense, before any computation."""
-    robust_only = {"--risk": args.risk, "--cvar-alpha": args.cvar_alpha, "--holdout": args.holdout,
+    robust_only = {"--seed": args.seed, "--risk": args.risk, "--cvar-alpha": args.cvar_alpha, "--holdout": args.holdout,
                    "--holdout-seed": args.holdout_seed, "--chunk-size": args.chunk_size}  # fmt: skip
     for name in ("--uncertainty", "--scale", "--spread", "--patch-shift-mm", "--kind"):
         robust_only[name] = getattr(args, name[2:].replace("-", "_"))  # None unless given
     if args.robust is None:
         given = [name for name, v in robust_only.items() if v is not None]
         if given:
-            raise ValueError(f"{', '.join(given)} only apply with --robust N")
+            raise ValueError(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} only with --robust N")
         return
     if args.resume:
         raise ValueError("--resume is not supported with --robust (two runs share the folder)")
+    if args.seed is None:
+        args.seed = 0
     if args.cvar_alpha is not None:
         if args.risk != "cvar":
             raise ValueError("--cvar-alpha needs --risk cvar")
@@ -200,6 +202,9 @@ def _run_tune(args: argparse.Namespace) -> int:
         kwargs["gradient"] = args.gradient
     if args.tune_eps:
         kwargs["tune_eps"] = True
+    if kwargs["iterations"] == 0 and not args.resume:
+        what = "--iterations 0" if args.iterations is not None else f"config {args.config}: tuner.iterations = 0"
+        raise ValueError(f"{what} runs no optimiser step, and without --resume there is no checkpoint: give at least 1")
     structure = args.controller or cfg["problem"]["controller"]
     reference = args.reference or cfg["problem"]["reference"]
     problem = problem_from_config(cfg, structure, reference)
@@ -459,8 +464,17 @@ def _run_sweep(args: argparse.Namespace) -> int:
             raise ValueError(f"--tuned {tuned_dir}: cannot read summary.json and history.json ({exc})") from None
         # The tune's costs and settle times are of its own horizon and step: compared with a grid
         # of another, they would mislead (a 10 s tune against a 2 s grid).
+        if not isinstance(tuned_summary, dict):
+            raise ValueError(f"--tuned {tuned_dir}: summary.json is not a jaxflex tune summary (a JSON object)")
+        job = (tuned_summary.get("structure"), tuned_summary.get("reference"))  # (absent in older summaries)
+        if None not in job and job != (structure, reference):
+            raise ValueError(
+                f"--tuned {tuned_dir} tuned the {job[0]} controller on a {job[1]} reference and the sweep maps the "
+                f"{structure} controller on a {reference} reference: give the sweep a config with "
+                f"problem.controller = {job[0]!r} and problem.reference = {job[1]!r} (and the tune's horizon and dt)"
+            )
         for key, unit, mine in (("t_final", "horizon", problem.t_final), ("dt", "step dt", problem.dt)):
-            theirs = tuned_summary.get(key) if isinstance(tuned_summary, dict) else None
+            theirs = tuned_summary.get(key)
             if not isinstance(theirs, (int, float)) or isinstance(theirs, bool):
                 raise ValueError(f"--tuned {tuned_dir}: summary.json holds no {key} (is it a jaxflex tune folder?)")
             if abs(theirs - mine) > 1e-9 * max(abs(mine), 1e-300):
@@ -468,6 +482,10 @@ def _run_sweep(args: argparse.Namespace) -> int:
                     f"--tuned {tuned_dir} was tuned with a {unit} of {theirs:g} s and the sweep's is {mine:g} s: "
                     f"give the sweep the tune's config (problem.{key} = {theirs:g})"
                 )
+        try:  # the tuned point, read before the sweep runs
+            tuned = base.replace(gains=gains_from_dict(tuned_summary["tuned"]["gains"], dtype=base.gains.lam.dtype))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"--tuned {tuned_dir}: summary.json holds no tuned SMC gains ({exc})") from None
     out = pathlib.Path(args.out)
     n_pts = x[1].size * y[1].size
     print(f"jaxflex sweep: {x[0]} x {y[0]}, {n_pts} closed-loop simulations at dt {problem.dt:g} s")
@@ -487,10 +505,6 @@ def _run_sweep(args: argparse.Namespace) -> int:
     if i_settle is not None:
         columns["grid best"] = summarize(problem, res.controller(i_settle))
     if tuned_summary is not None:
-        try:
-            tuned = base.replace(gains=gains_from_dict(tuned_summary["tuned"]["gains"], dtype=base.gains.lam.dtype))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"--tuned {tuned_dir}: summary.json holds no tuned SMC gains ({exc})") from None
         columns["tuned"] = summarize(problem, tuned)
         names = leaf_names(tuned)
         marks["tuned"] = tuple(_entry(tuned, *names[n]) for n in (x[0], y[0]))
@@ -610,7 +624,7 @@ def register(subparsers) -> None:
         metavar="N",
         help="tune on N plants drawn from the --uncertainty distribution (saturated); compare on held-out plants",
     )
-    r.add_argument("--seed", type=seed_arg, default=0, help="PRNG seed of the training plants (default 0)")
+    r.add_argument("--seed", type=seed_arg, default=None, help="PRNG seed of the training plants (default 0)")
     r.add_argument(
         "--risk",
         choices=("mean", "cvar", "pass"),

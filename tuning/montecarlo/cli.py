@@ -226,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
     names = ("t_final", "dt", "settle_time", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm", "tip_tol_mm")
     for name in names:
         value = getattr(args, name)
-        positive = name in ("t_final", "dt", "settle_time")
+        positive = name in ("t_final", "dt", "settle_time", "max_modal_tip_mm")
         if value is not None and (not math.isfinite(value) or value < 0 or (value == 0 and positive)):
             bound = "> 0" if positive else ">= 0"
             raise ValueError(f"--{name.replace('_', '-')} must be a finite number {bound}, got {value}")
@@ -277,6 +277,15 @@ def run(args: argparse.Namespace) -> int:
         gains, source = load_gains(args.gains, problem.n_channels)
         # The paper's controller on the nominal model, with the gains under test.
         problem = problem.replace(controller=jf.DecoupledSMC.build(problem.model, gains, problem.switching))
+    ratio = float(problem.t_final) / float(problem.dt)
+    if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
+        origin = f"of {args.controller}" if args.controller is not None else "(the default)"
+        horizon = "--t-final" if args.t_final is not None else f"the horizon {origin}"
+        step = "--dt" if args.dt is not None else f"the dt {origin}"
+        raise ValueError(
+            f"{horizon} = {float(problem.t_final):g} s must be a multiple of {step} = {float(problem.dt):g} s "
+            f"(ratio {ratio:.6g})"
+        )
     problem.validate()
     where = f"the dt of {args.controller}" if args.controller is not None else "the default dt (set --dt)"
     _check_dt(problem, "--dt" if args.dt is not None else where)
