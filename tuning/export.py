@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 from typing import Any
 
@@ -31,6 +32,14 @@ import jaxflex as jf
 from .structures import STRUCTURES, build_structure, reference_report
 
 FORMAT = "jaxflex.controller/1"
+
+DT_MAX = 1.0
+"""Largest ``dt`` [s] a controller.json may give (``TuningProblem.dt``'s bound)."""
+T_FINAL_MAX = 1e5
+"""Longest horizon [s] a controller.json, and ``jaxflex simulate --t-final``, may ask for (``TuningProblem.t_final``'s
+bound; also at most ``jaxflex._integrate.MAX_STEPS`` steps of dt)."""
+AGREE_RTOL = 1e-12
+"""Relative tolerance within which ``gains`` and ``law`` must agree with ``fields`` (what jaxflex runs)."""
 
 _TYPES = {
     jf.DecoupledSMC: "decoupled",
@@ -180,18 +189,180 @@ def write_controller(
     jf.io.atomic_write_json(path, controller_record(problem, controller, reference, rig=rig, **extra))
 
 
+def _show(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 5] + " ...]"
+
+
+def _kind_of(value: Any) -> str:
+    kinds = {str: "a string", bool: "a boolean", type(None): "null", dict: "an object", list: "a list"}
+    return kinds.get(type(value), "a number" if isinstance(value, (int, float)) else type(value).__name__)
+
+
+def _numbers(name: str, value: Any) -> np.ndarray:
+    """``value``, a JSON number or nested lists of them (finite), as a float array; raise naming ``name``
+    and the first bad entry otherwise (a string, a boolean, null, NaN, infinity)."""
+
+    def walk(v: Any, where: str) -> None:
+        if isinstance(v, list):
+            for i, item in enumerate(v):
+                walk(item, f"{where}[{i}]")
+            return
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{where} must be a JSON number, got {_show(v)} ({_kind_of(v)})")
+        try:
+            finite = math.isfinite(float(v))
+        except OverflowError:
+            finite = False
+        if not finite:
+            raise ValueError(f"{where} must be a finite number, got {_show(v)}")
+
+    walk(value, name)
+    try:
+        return np.asarray(value, dtype=float)
+    except ValueError:
+        raise ValueError(
+            f"{name} must be a rectangular array (nested lists of equal lengths), got {_show(value)}"
+        ) from None
+
+
+def _number(name: str, value: Any, lo: float, hi: float, unit: str, *, hi_open: bool = False) -> float:
+    """``value``: one JSON number in (lo, hi] (hi_open: (lo, hi)); raise naming ``name``, the value and the range."""
+    right = ")" if hi_open else "]"
+    span = f"({lo:g}, {'inf' if math.isinf(hi) else f'{hi:g}'}{right} {unit}"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name} must be a JSON number in {span}, got {_show(value)} ({_kind_of(value)})")
+    try:
+        v = float(value)
+    except OverflowError:
+        v = math.inf
+    if not (math.isfinite(v) and lo < v and (v < hi if hi_open else v <= hi)):
+        raise ValueError(f"{name} must be a finite number in {span}, got {_show(value)}")
+    return v
+
+
+def _section(record: dict, key: str) -> dict:
+    value = record[key]
+    if not isinstance(value, dict):
+        raise ValueError(f"{key} must be a JSON object, got {_show(value)} ({_kind_of(value)})")
+    return value
+
+
+def _input_names(n_inputs: int) -> list[str]:
+    return ["motor", *(f"pzt{i}" for i in range(1, n_inputs))]
+
+
+def _run_settings(record: dict, model: jf.Model) -> tuple[float, float, tuple[float, ...], bool]:
+    """The file's ``dt``, ``t_final``, ``u_limit_V`` and ``saturate``, checked (JSON numbers in range, one
+    limit per input of the model)."""
+    from jaxflex._integrate import MAX_STEPS
+
+    dt = _number("dt", record["dt"], 0.0, DT_MAX, "s")
+    t_final = _number("t_final", record["t_final"], 0.0, T_FINAL_MAX, "s")
+    ratio = t_final / dt
+    if ratio > MAX_STEPS or abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
+        raise ValueError(
+            f"t_final = {t_final!r} s must be a multiple of dt = {dt!r} s of at most {MAX_STEPS} (2**31 - 1) steps"
+        )
+    limits = record["u_limit_V"]
+    names = _input_names(model.n_inputs)
+    if not isinstance(limits, list) or len(limits) != model.n_inputs:
+        count = (
+            f"{len(limits)} value{'' if len(limits) == 1 else 's'}"
+            if isinstance(limits, list)
+            else f"not a list ({_kind_of(limits)})"
+        )
+        raise ValueError(
+            f"u_limit_V must give exactly one limit [V] per input of the rig, {model.n_inputs} "
+            f"({', '.join(names)}), got {count}: {_show(limits)}"
+        )
+    u_limit = tuple(
+        _number(f"u_limit_V[{i}] ({n})", v, 0.0, math.inf, "V", hi_open=True)
+        for i, (n, v) in enumerate(zip(names, limits))
+    )
+    saturate = record.get("saturate", False)
+    if not isinstance(saturate, bool):
+        raise ValueError(f"saturate must be true or false, got {_show(saturate)} ({_kind_of(saturate)})")
+    return dt, t_final, u_limit, saturate
+
+
+def _agree(name: str, given: np.ndarray, ref_name: str, runs: np.ndarray) -> None:
+    """Refuse ``given`` (a section an implementer reads) unless it equals ``runs`` (what jaxflex runs)
+    to ``AGREE_RTOL``, naming the first differing entry."""
+    if given.shape != runs.shape:
+        raise ValueError(
+            f"{name} has shape {given.shape} but {ref_name}, which jaxflex runs, has {runs.shape}: they must agree"
+        )
+    scale = np.maximum(np.abs(given), np.abs(runs))
+    # (plus round-off of the section's largest entry: an entry that should be 0 may come out 1e-30 elsewhere)
+    bad = np.abs(given - runs) > AGREE_RTOL * scale + 1e-15 * np.max(np.abs(runs), initial=0.0)
+    if np.any(bad):
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        at = "".join(f"[{i}]" for i in idx)
+        g, r = float(given[idx]), float(runs[idx])
+        raise ValueError(
+            f"{name}{at} = {g!r} disagrees with {ref_name}{at} = {r!r}, which jaxflex runs (relative difference "
+            f"{abs(g - r) / max(abs(g), abs(r)):.3g}, more than {AGREE_RTOL:g}): make the two agree"
+        )
+
+
+def _check_sections(record: dict, controller: Any, model: jf.Model, name: str) -> None:
+    """Refuse ``gains`` or ``law`` (read by another implementer) that disagree with ``fields`` (run by jaxflex)."""
+    gains = record.get("gains")
+    own = getattr(controller, "gains", None)
+    if gains is not None:
+        if own is None:
+            raise ValueError(
+                f"gains must be null for the {name} structure (it has no sliding mode gains), got {_show(gains)}"
+            )
+        if not isinstance(gains, dict):
+            raise ValueError(f"gains must be a JSON object with lam, k and eps, got {_show(gains)} ({_kind_of(gains)})")
+        keys = ("lam", "k", "eps")
+        odd = [k for k in gains if k not in keys]
+        if odd:
+            raise ValueError(f"gains has unknown key {odd[0]!r}: it holds lam, k and eps")
+        for k in keys:
+            if k not in gains:
+                raise ValueError(f"gains lacks {k!r}: it holds lam, k and eps")
+            _agree(f"gains.{k}", _numbers(f"gains.{k}", gains[k]), f"fields.gains.{k}", np.asarray(getattr(own, k)))
+    law = record.get("law")
+    if law is not None:
+        if not isinstance(law, dict):
+            raise ValueError(f"law must be a JSON object, got {_show(law)} ({_kind_of(law)})")
+        runs = law_matrices(controller, model)
+        odd = [k for k in law if k not in runs]
+        if odd:
+            raise ValueError(f"law has unknown key {odd[0]!r}: the {name} structure's law holds {', '.join(runs)}")
+        for k, v in runs.items():
+            if k not in law:
+                raise ValueError(f"law lacks {k!r}: the {name} structure's law holds {', '.join(runs)}")
+            _agree(f"law.{k}", _numbers(f"law.{k}", law[k]), f"the law of fields ({k})", np.asarray(v, float))
+
+
 def _reference_from(report: dict, model: jf.Model) -> jf.Reference:
+    if not isinstance(report, dict):
+        raise ValueError(f"reference must be a JSON object, got {_show(report)} ({_kind_of(report)})")
     kind = report.get("kind")
-    y = jnp.asarray(report["y_final_m"], dtype=jnp.result_type(model.A))
+    dtype = jnp.result_type(model.A)
+
+    def num(key: str, section: dict = report, where: str = "reference") -> Any:
+        return _numbers(f"{where}.{key}", section[key])
+
+    y = jnp.asarray(num("y_final_m"), dtype=dtype)
     if kind == "step":
         return jf.Setpoint(y)
-    base = jf.QuinticSlew.create(y, report["duration_s"], start=report.get("y_start_m"), t0=report.get("t0_s", 0.0))
+    if kind not in ("quintic", "zv", "zvd"):
+        raise ValueError(f"controller.json: unknown reference kind {kind!r}")
+    start = None if report.get("y_start_m") is None else num("y_start_m")
+    t0 = num("t0_s") if "t0_s" in report else 0.0
+    base = jf.QuinticSlew.create(y, float(num("duration_s")), start=start, t0=float(t0))
     if kind == "quintic":
         return base
-    if kind in ("zv", "zvd"):
-        sh = report["shaper"]
-        return jf.ShapedSlew.create(base, sh["omega_rad_s"], sh["xi"], kind=kind)
-    raise ValueError(f"controller.json: unknown reference kind {kind!r}")
+    sh = report["shaper"]
+    if not isinstance(sh, dict):
+        raise ValueError(f"reference.shaper must be a JSON object, got {_show(sh)} ({_kind_of(sh)})")
+    omega, xi = (float(num(k, sh, "reference.shaper")) for k in ("omega_rad_s", "xi"))
+    return jf.ShapedSlew.create(base, omega, xi, kind=kind)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,7 +387,10 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
     """Read a ``controller.json`` back into the jaxflex controller it was written from.
 
     Raises ``ValueError`` naming the file and the problem for a file that is missing, not
-    JSON, of another format, or whose fields do not fit the structure.
+    JSON, of another format, or whose fields do not fit the structure; for a number that is
+    not a finite JSON number (a string, a boolean, NaN) or out of range (``dt``, ``t_final``,
+    ``u_limit_V``: exactly one per input); and for ``gains`` or ``law`` that disagree with
+    ``fields`` (what jaxflex runs) by more than ``AGREE_RTOL``.
     """
     path = pathlib.Path(path)
     try:
@@ -234,25 +408,30 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
         name = record["structure"]
         if name not in STRUCTURES:
             raise ValueError(f"structure must be one of {STRUCTURES}, got {name!r}")
-        arrays = record["model"]["arrays"]
+        arrays = _section(_section(record, "model"), "arrays")
         names = [f.name for f in dataclasses.fields(jf.Model)]
         missing = [n for n in names if n not in arrays]
         if missing:
             raise ValueError(f"model.arrays lacks {', '.join(missing)}")
-        model = jf.Model(**{n: jnp.asarray(arrays[n], dtype=jnp.result_type(float)) for n in names})
+        dtype = jnp.result_type(float)
+        model = jf.Model(**{n: jnp.asarray(_numbers(f"model.arrays.{n}", arrays[n]), dtype=dtype) for n in names})
+        dt, t_final, u_limit, saturate = _run_settings(record, model)
         switching = record.get("switching") or "tanh"
-        template = build_structure(name, model, None, switching, dt=float(record["dt"]))
-        fields = record["fields"]
+        template = build_structure(name, model, None, switching, dt=dt)
+        fields = _section(record, "fields")
         leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
         new = []
         for p, leaf in leaves:
             key = _key(p)
-            value = jnp.asarray(fields[key], dtype=leaf.dtype)
+            value = jnp.asarray(_numbers(f"fields.{key}", fields[key]), dtype=leaf.dtype)
             if value.shape != leaf.shape:
                 raise ValueError(f"fields.{key} must have shape {leaf.shape}, got {value.shape}")
             new.append(value)
         controller = jax.tree_util.tree_unflatten(treedef, new)
+        controller.validate(model)
+        _check_sections(record, controller, model, name)
         reference = _reference_from(record["reference"], model)
+        reference.validate(model.n_outputs)
         plant = record.get("plant")
         rig = None if plant is None else jf.Rig.from_table(plant)
         if rig is not None:
@@ -265,10 +444,10 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
             reference=reference,
             model=model,
             structure=name,
-            dt=float(record["dt"]),
-            t_final=float(record["t_final"]),
-            u_limit_V=tuple(float(v) for v in record["u_limit_V"]),
-            saturate=bool(record.get("saturate", False)),
+            dt=dt,
+            t_final=t_final,
+            u_limit_V=u_limit,
+            saturate=saturate,
             record=record,
             rig=rig,
         )
@@ -276,8 +455,6 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
         raise ValueError(f"--controller {path}: missing key {exc}") from None
     except (TypeError, ValueError) as exc:
         raise ValueError(f"--controller {path}: {exc}") from None
-    controller.validate(model)
-    reference.validate(model.n_outputs)
     return loaded
 
 
@@ -292,6 +469,15 @@ def simulate_loaded(loaded: LoadedController, *, plant: jf.Model | None = None) 
         dt=loaded.dt,
         u_limit=limits if loaded.saturate else None,
     )
+
+
+def _longest_horizon(dt: float) -> float:
+    """The longest horizon [s] at step ``dt``: ``T_FINAL_MAX``, or ``MAX_STEPS`` steps where that is shorter,
+    rounded down to a multiple of ``dt``."""
+    from jaxflex._integrate import MAX_STEPS
+
+    steps = T_FINAL_MAX / dt * (1 + 1e-12)  # (inf for a subnormal dt: MAX_STEPS then)
+    return (MAX_STEPS if steps >= MAX_STEPS else math.floor(steps)) * dt
 
 
 def _run_simulate(args: Any) -> int:
@@ -317,9 +503,14 @@ def _run_simulate(args: Any) -> int:
             )
         on = f"the rig of {args.config}"
     if args.t_final is not None:
+        longest = _longest_horizon(loaded.dt)
         ratio = args.t_final / loaded.dt
-        if not (args.t_final > 0 and abs(ratio - round(ratio)) <= 1e-9 * ratio):
-            raise ValueError(f"--t-final must be > 0 and a multiple of dt = {loaded.dt:g} s, got {args.t_final!r}")
+        # (inf and nan fail the first test, before round(), which takes neither.)
+        if not (0 < args.t_final <= longest and abs(ratio - round(ratio)) <= 1e-9 * ratio):
+            raise ValueError(
+                f"--t-final must be > 0, at most {longest:.10g} s (the longest horizon accepted) and a multiple of "
+                f"dt = {loaded.dt:g} s, got {args.t_final!r}"
+            )
         loaded = dataclasses.replace(loaded, t_final=float(args.t_final))
     print(
         f"jaxflex simulate: {loaded.structure} controller from {args.controller}, {loaded.record['reference']['kind']} "
