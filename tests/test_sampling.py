@@ -64,6 +64,15 @@ def test_normal_kind_is_truncated_and_conditions_are_drawn():
     assert set(s.deviation) == {"E"}
 
 
+def test_a_seed_for_a_key_is_refused_with_the_fix():
+    with pytest.raises(
+        TypeError, match=r"key must be a JAX PRNG key.*got 3 \(int\): for seed 3, pass jax.random.key\(3\)"
+    ):
+        sample(3, 4)
+    with pytest.raises(TypeError, match=r"key must be a JAX PRNG key"):
+        sample("0", 4)
+
+
 @pytest.mark.parametrize(
     ("unc", "message"),
     [

@@ -306,6 +306,9 @@ def sample(
     """
     uncertainty = Uncertainty() if uncertainty is None else uncertainty
     nominal = jf.LinkParams.paper() if nominal is None else nominal
+    if isinstance(key, (bool, int, float, np.number)) or not hasattr(key, "dtype"):
+        hint = f": for seed {key!r}, pass jax.random.key({key!r})" if isinstance(key, (int, np.integer)) else ""
+        raise TypeError(f"key must be a JAX PRNG key, jax.random.key(seed), got {key!r} ({type(key).__name__}){hint}")
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"the number of samples n must be a positive integer, got {n!r}")
     if not isinstance(start, (int, np.integer)) or start < 0:
