@@ -231,3 +231,20 @@ def test_simulate_refuses_a_bad_t_final_with_exit_2(files, tmp_path, capsys, val
     assert "Traceback" not in err and "OverflowError" not in err
     assert T_FINAL in err
     assert not out.exists()
+
+
+def test_simulate_refuses_a_horizon_whose_trajectory_would_not_fit_in_memory(files, tmp_path, capsys, monkeypatch):
+    # 8 GiB of RAM: a 1e5 s run at the file's dt stores 2e8 samples (~30 GiB with its working copies).
+    import os
+
+    from tuning import export
+
+    sysconf = os.sysconf
+    pages = 8 * 2**30 // sysconf("SC_PAGE_SIZE")
+    monkeypatch.setattr(export.os, "sysconf", lambda name: pages if name == "SC_PHYS_PAGES" else sysconf(name))
+    out = tmp_path / "sim"
+    argv = ["simulate", "--controller", files["collocated"][0], "--out", out, "--t-final", "1e5"]
+    assert _cli(argv) == 2
+    err = capsys.readouterr().err
+    assert "more than half of this machine's 8 GiB: give --t-final <=" in err and "Traceback" not in err
+    assert not out.exists()

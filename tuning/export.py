@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import pathlib
 from typing import Any
 
@@ -480,6 +481,32 @@ def _longest_horizon(dt: float) -> float:
     return (MAX_STEPS if steps >= MAX_STEPS else math.floor(steps)) * dt
 
 
+#: Memory of a stored trajectory while ``jaxflex simulate`` measures and writes it (the metrics'
+#: temporaries, the host copies, the file), as a multiple of the trajectory itself: peak RSS above the
+#: short run's measured 1.4x at 1000 s and 1.3x at 4000 s (dt = 0.5 ms); 2 leaves a margin.
+_WORKING_COPIES = 2
+
+
+def _check_memory(loaded: LoadedController, what: str) -> None:
+    """Refuse a run whose stored trajectory (every step) would not fit in half of this machine's
+    memory, naming the longest horizon that does (a horizon of 1e5 s at dt = 0.5 ms is 2e8 samples)."""
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # not a POSIX system: no check
+        return
+    model = loaded.model
+    per_sample = 8 * (1 + model.n_states + 2 * model.n_outputs + 2 * model.n_inputs)  # t, x, y, r, u, u_applied
+    n_saved = round(loaded.t_final / loaded.dt) + 1
+    need = _WORKING_COPIES * per_sample * n_saved
+    if need > ram / 2:
+        fits = math.floor((ram / 2) / (_WORKING_COPIES * per_sample)) - 1
+        raise ValueError(
+            f"{what} = {loaded.t_final:g} s at dt = {loaded.dt:g} s stores {n_saved:.3g} samples, about "
+            f"{need / 2**30:.3g} GiB while it is measured and written, more than half of this machine's "
+            f"{ram / 2**30:.3g} GiB: give --t-final <= {fits * loaded.dt:.4g} s"
+        )
+
+
 def _run_simulate(args: Any) -> int:
     from .report import closed_loop_bode, plot_trajectory
 
@@ -516,6 +543,7 @@ def _run_simulate(args: Any) -> int:
         f"jaxflex simulate: {loaded.structure} controller from {args.controller}, {loaded.record['reference']['kind']} "
         f"reference, horizon {loaded.t_final:g} s, dt {loaded.dt:g} s, on {on}"
     )
+    _check_memory(loaded, "--t-final" if args.t_final is not None else f"the horizon of {args.controller}")
     traj = simulate_loaded(loaded, plant=plant)
     spec = jf.Spec().resolved(np.asarray(loaded.u_limit_V), loaded.t_final)
     m = jax.device_get(jf.trajectory_metrics(traj, spec.settle_tol, tip_tol_m=spec.recorder_tip_tol_m))
