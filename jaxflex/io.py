@@ -48,7 +48,8 @@ def check_output_dir(path: str | os.PathLike, option: str = "--out") -> pathlib.
 
     Checked before any computation, so that a run does not fail at its first write: the
     path must be a folder or not exist yet, and its nearest existing ancestor a writable
-    folder. Nothing is created.
+    folder in which a folder can be made (tried with an empty one, removed again). Nothing is
+    left behind.
     """
     path = pathlib.Path(path)
     if path.exists() and not path.is_dir():
@@ -62,6 +63,12 @@ def check_output_dir(path: str | os.PathLike, option: str = "--out") -> pathlib.
         raise ValueError(f"{option} {path}: {probe} is not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ValueError(f"{option} {path}: cannot write to {probe} (permission denied)")
+    # Permission bits do not tell everything (a pseudo file system such as /proc or /sys, where even
+    # root cannot create a folder): make an empty folder there and remove it again.
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".jaxflex-probe-", dir=probe))
+    except OSError as exc:
+        raise ValueError(f"{option} {path}: cannot create a folder in {probe} ({exc.strerror})") from None
     return path
 
 
