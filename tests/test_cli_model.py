@@ -69,7 +69,12 @@ def test_every_command_refuses_an_output_path_that_cannot_be_a_folder(tmp_path, 
     assert afile.read_text() == "x"
 
 
-def test_an_output_folder_where_no_folder_can_be_made_is_refused_before_the_run(tmp_path, capsys):
+def test_the_output_folder_check_leaves_nothing_behind(tmp_path):
+    assert jf.io.check_output_dir(tmp_path / "new" / "deeper") == tmp_path / "new" / "deeper"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_output_folder_where_no_folder_can_be_made_is_refused_before_the_run(capsys):
     # /proc grants root every permission bit, yet nothing can be created there: the check tries.
     proc = pathlib.Path("/proc")
     if not proc.is_dir() or not os.access(proc, os.W_OK | os.X_OK):
@@ -78,9 +83,6 @@ def test_an_output_folder_where_no_folder_can_be_made_is_refused_before_the_run(
     assert cli.main(["tune", "--out", str(target), "--iterations", "1"]) == 2
     err = capsys.readouterr().err
     assert f"--out {target}: cannot create a folder in /proc" in err and "Traceback" not in err
-    # A folder that can be made passes the check and leaves nothing behind.
-    assert jf.io.check_output_dir(tmp_path / "new" / "deeper") == tmp_path / "new" / "deeper"
-    assert list(tmp_path.iterdir()) == []
 
 
 def test_written_files_get_the_umask_mode_not_0600(tmp_path):
