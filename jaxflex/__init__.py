@@ -52,9 +52,16 @@ from ._metrics import slew as slew
 from ._metrics import slew_time as slew_time
 from ._metrics import tip_deflection as tip_deflection
 from ._metrics import trajectory_metrics as trajectory_metrics
+from ._realtime import Continuous as Continuous
+from ._realtime import Sampled as Sampled
+from ._realtime import discretise as discretise
+from ._realtime import sampled_loop_matrix as sampled_loop_matrix
+from ._realtime import sampled_spectral_radius as sampled_spectral_radius
+from ._realtime import truncate as truncate
 from ._recorders import Recorder as Recorder
 from ._recorders import RunningMetrics as RunningMetrics
 from ._recorders import Store as Store
+from ._sensors import Sensors as Sensors
 from ._statespace import StateSpace as StateSpace
 from ._statespace import closed_loop_statespace as closed_loop_statespace
 from ._statespace import frequency_response as frequency_response
@@ -65,7 +72,10 @@ from .controllers import LQR as LQR
 from .controllers import CollocatedSMC as CollocatedSMC
 from .controllers import Controller as Controller
 from .controllers import DecoupledSMC as DecoupledSMC
+from .controllers import HubEstimator as HubEstimator
 from .controllers import JointLinearisedSMC as JointLinearisedSMC
+from .controllers import Observer as Observer
+from .controllers import OutputFeedback as OutputFeedback
 from .controllers import PartialSMC as PartialSMC
 from .controllers._decoupling import Decoupling as Decoupling
 from .controllers._decoupling import DecouplingError as DecouplingError
@@ -80,6 +90,7 @@ from .plant import LinkParams as LinkParams
 from .plant import Model as Model
 from .plant import Rig as Rig
 from .plant import build_model as build_model
+from .plant import truth_model as truth_model
 from .references import QuinticSlew as QuinticSlew
 from .references import Reference as Reference
 from .references import Setpoint as Setpoint
@@ -93,14 +104,18 @@ __all__ = [
     "RK4_STABILITY_LIMIT",
     "SWITCHING",
     "CollocatedSMC",
+    "Continuous",
     "Controller",
     "DecoupledSMC",
     "Decoupling",
     "DecouplingError",
+    "HubEstimator",
     "JointLinearisedSMC",
     "LinkParams",
     "Metrics",
     "Model",
+    "Observer",
+    "OutputFeedback",
     "PartialSMC",
     "QuinticSlew",
     "Recorder",
@@ -108,7 +123,9 @@ __all__ = [
     "Rig",
     "RunningMetrics",
     "SMCGains",
+    "Sampled",
     "SensorNoise",
+    "Sensors",
     "Setpoint",
     "ShapedSlew",
     "Spec",
@@ -123,6 +140,7 @@ __all__ = [
     "control_law",
     "controllers",
     "decouple",
+    "discretise",
     "final_error",
     "frequency_response",
     "joint_settle_time",
@@ -134,6 +152,8 @@ __all__ = [
     "reaching_time",
     "references",
     "relative_degrees",
+    "sampled_loop_matrix",
+    "sampled_spectral_radius",
     "settle_time",
     "simulate",
     "simulate_batch",
@@ -147,4 +167,6 @@ __all__ = [
     "to_statespace",
     "trajectory_from_states",
     "trajectory_metrics",
+    "truncate",
+    "truth_model",
 ]

@@ -28,6 +28,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._realtime import (
+    CONTINUOUS,
+    Continuous,
+    Sampled,
+    _run_sampled_jit,
+    check_implementation,
+    check_rk4_between_samples,
+    check_sampled_stability,
+    design_outputs,
+    is_stateful,
+    truncate,
+)
 from ._recorders import Recorder, Store
 from ._trajectory import Trajectory
 from ._validation import (
@@ -613,6 +625,7 @@ def simulate(
     record: Recorder | None = None,
     save_every: int | None = None,
     unroll: int = 1,
+    implementation: Continuous | Sampled = CONTINUOUS,
 ) -> Any:
     """Simulate ``controller`` on ``plant`` tracking ``reference`` with fixed-step RK4.
 
@@ -633,6 +646,11 @@ def simulate(
             ``RunningMetrics(tol, explode_m)`` (``Metrics``, no stored response).
         save_every: shorthand for ``record=Store(save_every)``.
         unroll: steps per scan iteration handed to ``lax.scan`` (a performance knob).
+        implementation: ``Continuous()`` (default: the law at every RK4 stage on the exact state)
+            or ``Sampled(period, delay, sensors)``: the law sampled every ``period`` on what the
+            sensors give, its command held and applied ``delay`` samples later; the plant may
+            then have more modes than the controller's design model (a truth plant; README,
+            "The real-time loop").
 
     Returns:
         What ``record`` returns: by default a ``Trajectory`` with ``1 + t_final / (dt * every)``
@@ -650,8 +668,84 @@ def simulate(
         >>> traj = simulate(model, ctrl, jnp.array([1.1 * jnp.pi / 4, 0.0, 0.0]), t_final=2.0, dt=1e-4)
     """
     n_steps, record = _recorder(t_final, dt, record, save_every, unroll)
+    if implementation is not CONTINUOUS:
+        check_implementation(implementation)
+        if isinstance(implementation, Sampled):
+            args, statics = _prepare_sampled(
+                plant, controller, reference, dt, x0, u_limit, disturbance, noise, implementation
+            )
+            return _run_sampled_jit(*args, n_steps=n_steps, record=record, unroll=int(unroll), **statics)
+    if is_stateful(controller):
+        raise ValueError(
+            f"{type(controller).__name__} carries a state from sample to sample: run it with "
+            "implementation=jaxflex.Sampled(period, delay, sensors)"
+        )
     args = _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise)
     return _simulate_jit(args, n_steps=n_steps, record=record, unroll=int(unroll))
+
+
+def _prepare_sampled(plant, controller, reference, dt, x0, u_limit, disturbance, noise, implementation):
+    """``simulate``'s checks of a sampled run: (the loop's positional arguments, its static sizes)."""
+    if not isinstance(plant, Model):
+        raise TypeError(f"plant must be a jaxflex.Model (build_model), got {type(plant).__name__}")
+    if not callable(controller):
+        raise TypeError(f"controller must be a jaxflex.Controller, got {type(controller).__name__}")
+    dtype = jnp.result_type(plant.A)
+    reference = as_reference(reference, dtype)
+    n_c = design_outputs(reference)
+    design_modes = n_c - 1
+    if not 1 <= design_modes <= plant.n_modes:
+        raise ValueError(
+            f"the reference has {n_c} outputs, so the controller's design model has {design_modes} modes: the plant "
+            f"must have at least as many (it has {plant.n_modes})"
+        )
+    reference.validate(n_c)
+    sensors = implementation.sensors
+    if sensors is not None:
+        sensors.check(plant)
+        if noise is not None:
+            raise ValueError("noise: give the sensors' own noise (jaxflex.Sensors) with Sampled(sensors=...), not both")
+        if not getattr(controller, "reads_sensors", False):
+            raise ValueError(
+                f"{type(controller).__name__} is a state-feedback law and the loop measures through sensors: wrap it "
+                "in jaxflex.OutputFeedback(law, estimator) (an estimator turns the sensors' vector into a state)"
+            )
+    elif getattr(controller, "reads_sensors", False):
+        raise ValueError(
+            f"{type(controller).__name__} reads sensors: give them, implementation=jaxflex.Sampled(..., sensors=...)"
+        )
+    n_sub = implementation.substeps(dt)
+    design = truncate(plant, design_modes) if is_concrete(plant) else None
+    if design is not None and hasattr(controller, "validate") and is_concrete(controller):
+        controller.validate(design)
+    n_x = plant.n_states
+    x0 = np.zeros(n_x, dtype) if x0 is None else jnp.asarray(x0, dtype=dtype)
+    check_shape("x0", x0, (n_x,))
+    u_limit_arr = _as_limit(u_limit, plant.n_inputs, dtype)
+    b_w = None
+    if disturbance is not None:
+        check_numeric("disturbance", disturbance)
+        w = jnp.asarray(disturbance, dtype=dtype)
+        check_shape("disturbance", w, (n_x // 2,))
+        if is_concrete(w) and not np.all(np.isfinite(np.asarray(w))):
+            raise ValueError(f"disturbance must be finite [N m on theta, N on each a_i], got {fmt(w)}")
+        b_w = jnp.concatenate([jnp.zeros(n_x // 2, dtype), jnp.linalg.solve(plant.M, w)])
+    if noise is not None:
+        check_shape("noise.std", noise.std, (2 * n_c,))
+        _check_std(noise.std)
+    if is_concrete(x0, u_limit_arr):
+        if not np.all(np.isfinite(np.asarray(x0))):
+            raise ValueError(f"x0 must be finite, got {fmt(x0)}")
+        lim = np.asarray(u_limit_arr)
+        if np.any(np.isnan(lim) | (lim <= 0)):
+            raise ValueError(f"u_limit must be > 0 per input [V] (+inf: no limit), got {fmt(lim)}")
+    if is_concrete(plant, controller, implementation):
+        check_model_finite(plant, "the plant")
+        if implementation.integrator == "rk4":
+            check_rk4_between_samples(plant, float(dt))
+        check_sampled_stability(plant, controller, implementation, design_modes)
+    args = (plant, controller, reference, x0, u_limit_arr, _host(dt, dtype), b_w, noise, implementation)
+    return args, {"n_sub": n_sub, "design_modes": design_modes}
 
 
 def _leaf_flags(name: str, tree: Any, axes: Any) -> tuple[bool, ...]:

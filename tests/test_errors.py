@@ -126,8 +126,10 @@ def test_build_model_rejects(setup, changes, message):
 
 def test_build_model_rejects_sizes(setup):
     params = setup[0]
-    with pytest.raises(ValueError, match=r"n_modes must be an integer from 1 to 4, got 5"):
-        jf.build_model(params, n_modes=5)
+    with pytest.raises(ValueError, match=r"n_modes must be an integer from 1 to 12, got 13"):
+        jf.build_model(params, n_modes=13)
+    with pytest.raises(ValueError, match=r"n_elements must be an integer from 32 to 400 \(for n_modes=8\), got 31"):
+        jf.truth_model(params, n_modes=8, n_elements=31)
     with pytest.raises(ValueError, match=r"n_elements must be an integer from 4 to 400 \(for n_modes=2\), got 2"):
         jf.build_model(params, n_elements=2)
     with pytest.raises(ValueError, match=r"n_elements must be an integer from 4 to 400 \(for n_modes=2\), got 401"):

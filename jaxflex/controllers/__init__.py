@@ -28,6 +28,11 @@ from ._decoupling import Decoupling as Decoupling
 from ._decoupling import DecouplingError as DecouplingError
 from ._decoupling import decouple as decouple
 from ._decoupling import relative_degrees as relative_degrees
+from ._estimators import HubEstimator as HubEstimator
+from ._estimators import Observer as Observer
+from ._estimators import OutputFeedback as OutputFeedback
+from ._estimators import kalman_gain as kalman_gain
+from ._estimators import solve_dare as solve_dare
 from ._joint import JointLinearisedSMC as JointLinearisedSMC
 from ._lqr import LQR as LQR
 from ._riccati import lqr_gain as lqr_gain
@@ -46,14 +51,19 @@ __all__ = [
     "DecoupledSMC",
     "Decoupling",
     "DecouplingError",
+    "HubEstimator",
     "JointLinearisedSMC",
+    "Observer",
+    "OutputFeedback",
     "PartialSMC",
     "SMCGains",
     "control_law",
     "decouple",
+    "kalman_gain",
     "lqr_gain",
     "relative_degrees",
     "sliding_surface",
     "solve_care",
+    "solve_dare",
     "switch",
 ]

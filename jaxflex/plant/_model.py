@@ -31,11 +31,21 @@ from ._params import LinkParams
 MAX_ELEMENTS = 400
 
 
+#: Most flexible modes a model keeps (a truth plant for spillover; the design model keeps 2).
+MAX_MODES = 12
+
+
+def min_elements(n_modes: int) -> int:
+    """Fewest beam elements for ``n_modes`` modes: max(4, 2 n) up to 4 modes, 4 n beyond (mode n has
+    about n / 2 wavelengths: four elements per mode keep omega_n within 0.1 % of a fine mesh)."""
+    return max(4, 2 * n_modes) if n_modes <= 4 else 4 * n_modes
+
+
 def check_sizes(n_elements: int, n_modes: int) -> None:
-    """Raise ``ValueError`` unless 1 <= n_modes <= 4 and max(4, 2 n_modes) <= n_elements <= MAX_ELEMENTS."""
-    if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= 4:
-        raise ValueError(f"n_modes must be an integer from 1 to 4, got {n_modes!r}")
-    low = max(4, 2 * n_modes)
+    """Raise ``ValueError`` unless 1 <= n_modes <= MAX_MODES and min_elements(n_modes) <= n_elements <= MAX_ELEMENTS."""
+    if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= MAX_MODES:
+        raise ValueError(f"n_modes must be an integer from 1 to {MAX_MODES}, got {n_modes!r}")
+    low = min_elements(n_modes)
     if (
         not isinstance(n_elements, (int, np.integer))
         or isinstance(n_elements, bool)
@@ -120,7 +130,8 @@ def build_model(
         params: physical parameters (``LinkParams.paper()`` for the default preset).
         n_elements: number of Hermite beam elements, from max(4, 2 * n_modes) to
             ``jaxflex.plant.MAX_ELEMENTS`` = 400 (default 40).
-        n_modes: number of flexible modes kept, 1 to 4 (default 2, the paper's choice).
+        n_modes: number of flexible modes kept, 1 to ``MAX_MODES`` = 12 (default 2, the paper's
+            choice; ``LinkParams.xi`` needs one damping ratio per mode: ``truth_model`` extends it).
         pzt_cross_stiffness: full PZT stiffness matrix (default). ``False`` keeps only its
             diagonal, the paper's orthogonality assumption (README, Model note 6).
 
@@ -223,3 +234,20 @@ def _build(p: LinkParams, n_elements: int, n_modes: int, pzt_cross_stiffness: bo
     C = jnp.zeros((n, 2 * n), dtype).at[0, 0].set(p.L)
     C = C.at[jnp.arange(1, n), jnp.arange(1, n)].set(phi_tip)
     return Model(omega=omega, phi_tip=phi_tip, M=M, K=K, Kp=Kp, H=H, f=f, A=A, B=B, C=C, nodal=nodal, length=p.L)
+
+
+def truth_model(params: LinkParams, n_modes: int = 4, n_elements: int | None = None, **kwargs) -> Model:
+    """A higher-fidelity plant of the same rig: ``build_model`` with ``n_modes`` modes (default 4),
+    ``params.xi`` extended with its last ratio for the modes it does not name, and enough elements
+    (default ``max(40, min_elements(n_modes))``). Its first modes equal the design model's (same mesh):
+    ``jaxflex.truncate(truth, 2)`` is ``build_model(params)``. Works under ``vmap`` over ``params``."""
+    if n_elements is None:
+        n_elements = max(40, min_elements(n_modes)) if isinstance(n_modes, (int, np.integer)) else 40
+    check_sizes(n_elements, n_modes)
+    xi = jnp.asarray(params.xi)
+    have = int(xi.shape[-1])
+    if have > n_modes:
+        xi = xi[..., :n_modes]
+    elif have < n_modes:
+        xi = jnp.concatenate([xi, jnp.broadcast_to(xi[..., -1:], (*xi.shape[:-1], n_modes - have))], axis=-1)
+    return build_model(params.replace(xi=xi), n_elements, n_modes, **kwargs)
