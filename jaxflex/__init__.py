@@ -54,6 +54,7 @@ from ._metrics import tip_deflection as tip_deflection
 from ._metrics import trajectory_metrics as trajectory_metrics
 from ._realtime import Continuous as Continuous
 from ._realtime import Sampled as Sampled
+from ._realtime import check_sampled_loop as check_sampled_loop
 from ._realtime import discretise as discretise
 from ._realtime import sampled_loop_matrix as sampled_loop_matrix
 from ._realtime import sampled_spectral_radius as sampled_spectral_radius
@@ -134,6 +135,7 @@ __all__ = [
     "Trajectory",
     "as_reference",
     "build_model",
+    "check_sampled_loop",
     "check_step_size",
     "closed_loop_jacobian",
     "closed_loop_statespace",

@@ -299,6 +299,18 @@ def check_rk4_between_samples(plant: Model, dt: float) -> None:
         )
 
 
+def check_sampled_loop(plant: Model, controller: Any, implementation: Sampled, dt: float,
+                       design_modes: int | None = None) -> None:  # fmt: skip
+    """``simulate``'s checks of a sampled loop before it runs (concrete values): the period a multiple
+    of dt, RK4 stable on the plant between samples (``integrator="rk4"``), and the linearised sampled
+    loop stable (``sampled_spectral_radius`` < 1). ``design_modes``: the controller's (default: the
+    plant's)."""
+    implementation.substeps(dt)
+    if implementation.integrator == "rk4":
+        check_rk4_between_samples(plant, float(dt))
+    check_sampled_stability(plant, controller, implementation, plant.n_modes if design_modes is None else design_modes)
+
+
 # ----------------------------------------------------------------------------------------------
 # The loop
 

@@ -232,14 +232,16 @@ def simulate_response(
     problem: TuningProblem, controller: Any = None, plant: jf.Model | None = None, reference: Any = None
 ) -> jf.Trajectory:
     """The closed-loop response of ``controller`` (default: the problem's) on ``plant``
-    (default: the nominal model), tracking ``reference`` (default: the problem's)."""
+    (default: ``problem.truth``, the nominal model unless a truth plant is set), tracking
+    ``reference`` (default: the problem's), in the problem's implementation."""
     return jf.simulate(
-        problem.model if plant is None else plant,
+        problem.truth if plant is None else plant,
         problem.controller if controller is None else controller,
         problem.reference if reference is None else reference,
         t_final=float(problem.t_final),
         dt=float(problem.dt),
         u_limit=problem.limits if problem.saturate else None,
+        implementation=problem.implementation,
     )
 
 

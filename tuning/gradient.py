@@ -42,9 +42,16 @@ def check_gradient(gradient: str) -> None:
         raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
 
 
-def resolve_gradient(gradient: str, n_params: int, *, robust: bool, custom_cost: bool) -> str:
-    """``"forward"`` or ``"reverse"`` for a tuning run (see the module docstring)."""
+def resolve_gradient(gradient: str, n_params: int, *, robust: bool, custom_cost: bool, sampled: bool = False) -> str:
+    """``"forward"`` or ``"reverse"`` for a tuning run (see the module docstring; a sampled loop,
+    ``jf.Sampled``, is differentiated in reverse mode only)."""
     check_gradient(gradient)
+    if sampled:
+        if gradient == "forward":
+            raise ValueError(
+                "gradient='forward' runs the continuous loop's sensitivities; a sampled loop takes 'reverse'"
+            )
+        return "reverse"
     if gradient == "forward" and (robust or custom_cost):
         what = "a batch of plants (robust tuning)" if robust else "a custom cost function (evaluate_fn)"
         raise ValueError(f"gradient='forward' needs one plant and the built-in cost; this run has {what}")
@@ -84,7 +91,7 @@ def value_and_grad(problem: TuningProblem, space: Space, gradient: str = "auto")
     """θ -> ((cost, (evaluation, controller, reference)), dcost/dθ) of ``tuning.cost.evaluate``
     on the nominal plant, the way the tuner differentiates it (``gradient``: ``"auto"``,
     ``"forward"`` or ``"reverse"``; see the module docstring). Pure JAX: jit it."""
-    mode = resolve_gradient(gradient, len(space.names()), robust=False, custom_cost=False)
+    mode = resolve_gradient(gradient, len(space.names()), robust=False, custom_cost=False, sampled=problem.sampled)
     if mode == "forward":
         return lambda theta: forward_value_and_grad(problem, space, theta)
 

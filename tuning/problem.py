@@ -110,6 +110,10 @@ class TuningProblem:
         eps_courant: k·dt/eps of the ``"courant"`` rule (< 2.78, RK4's limit).
         saturate: apply ``u_limit`` to the plant (default False: the limits are a design
             constraint on the commanded voltages, the plant gets what the controller asks).
+        implementation: how the controller runs (``jf.Continuous()``, the default, or
+            ``jf.Sampled(period, delay, sensors)``: the real-time loop).
+        plant: the plant the controller is judged on (default None: ``model``), e.g. a truth
+            plant with more modes (``jf.truth_model``) in the real-time loop.
     """
 
     model: jf.Model
@@ -124,6 +128,18 @@ class TuningProblem:
     eps_rate: float = 1000.0
     eps_courant: float = 1.0
     saturate: bool = False
+    implementation: Any = dataclasses.field(default_factory=jf.Continuous)
+    plant: Any = None
+
+    @property
+    def sampled(self) -> bool:
+        """Whether the controller runs sampled (``jf.Sampled``): the real-time loop."""
+        return isinstance(self.implementation, jf.Sampled)
+
+    @property
+    def truth(self) -> jf.Model:
+        """The plant the controller is judged on: ``plant``, or the nominal ``model``."""
+        return self.model if self.plant is None else self.plant
 
     @property
     def n_channels(self) -> int:
@@ -157,7 +173,11 @@ class TuningProblem:
         return CHANNELS[: self.n_channels]
 
     def rate_limit(self) -> float:
-        """Largest switching rate k/eps or slope lambda [1/s] the tuner allows: half RK4's limit."""
+        """Largest switching rate k/eps or slope lambda [1/s] the tuner allows: half RK4's limit / dt, or
+        in a sampled loop (where RK4 integrates the plant alone) the sampling's Nyquist rate pi / T_s
+        (the sampled loop's own stability bounds the hub further: ``tuning.structures``)."""
+        if self.sampled:
+            return math.pi / self.implementation.period
         return 0.5 * jf.RK4_STABILITY_LIMIT / self.dt
 
     def validate(self) -> None:
@@ -185,6 +205,25 @@ class TuningProblem:
             self.controller.validate(self.model)
         if self.slew == 0.0:
             raise ValueError("problem.reference must ask for a non-zero joint move (r_1 at the horizon is 0)")
+        if not isinstance(self.implementation, (jf.Continuous, jf.Sampled)):
+            raise ValueError(
+                f"problem.implementation must be jf.Continuous() or jf.Sampled(...), got {type(self.implementation).__name__}"
+            )
+        if self.sampled:
+            self.implementation.substeps(self.dt)  # the period a multiple of dt
+        if self.plant is not None:
+            if not isinstance(self.plant, jf.Model):
+                raise ValueError(f"problem.plant must be a jf.Model, got {type(self.plant).__name__}")
+            if self.plant.n_modes < self.model.n_modes or self.plant.n_inputs != self.model.n_inputs:
+                raise ValueError(
+                    f"problem.plant ({self.plant.n_modes} modes, {self.plant.n_inputs} inputs) must have at least the "
+                    f"model's {self.model.n_modes} modes and its {self.model.n_inputs} inputs"
+                )
+            if self.plant.n_modes > self.model.n_modes and not self.sampled:
+                raise ValueError(
+                    "problem.plant has more modes than the model: a truth plant needs the sampled loop "
+                    "(problem.implementation = jf.Sampled(...)), where the controller reads only its sensors"
+                )
         self.resolved_spec  # noqa: B018 (validates the spec against the limits and the horizon)
 
     def eps_for(self, k: Any, rate: Any = None) -> jnp.ndarray:
@@ -197,6 +236,16 @@ class TuningProblem:
 
     def replace(self, **changes: Any) -> TuningProblem:
         return dataclasses.replace(self, **changes)
+
+    def check_loop(self, controller: Any = None) -> None:
+        """Raise ``ValueError`` if ``controller`` (default the problem's) cannot run: RK4's step-size limit
+        in the continuous loop (``jf.check_step_size``), the sampled loop's checks on the truth plant
+        otherwise (``jf.check_sampled_loop``)."""
+        controller = self.controller if controller is None else controller
+        if self.sampled:
+            jf.check_sampled_loop(self.truth, controller, self.implementation, float(self.dt), self.model.n_modes)
+        else:
+            jf.check_step_size(self.model, controller, float(self.dt), self.limits if self.saturate else None)
 
 
 def build_controller(

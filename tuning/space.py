@@ -36,6 +36,22 @@ ROOTS = ("controller", "reference", "tie")
 """The roots a leaf path starts from."""
 
 
+def law_of(controller: Any) -> Any:
+    """The state-feedback law of a controller: ``controller.law`` of a ``jf.OutputFeedback`` (the
+    real-time loop's output feedback), else the controller itself."""
+    return controller.law if isinstance(controller, jf.OutputFeedback) else controller
+
+
+def with_law(controller: Any, law: Any) -> Any:
+    """``controller`` with its law replaced (see ``law_of``)."""
+    return dataclasses.replace(controller, law=law) if isinstance(controller, jf.OutputFeedback) else law
+
+
+def law_path(controller: Any) -> str:
+    """The dotted path of the law's fields in a space (``"controller.law"`` or ``"controller"``)."""
+    return "controller.law" if isinstance(controller, jf.OutputFeedback) else "controller"
+
+
 # ---------------------------------------------------------------------------------------
 # Paths into pytrees of dataclasses, dicts and sequences.
 
@@ -115,9 +131,9 @@ class EpsFollowsK:
     problem: TuningProblem = dataclasses.field(repr=False)
 
     def __call__(self, controller: Any, reference: Any) -> tuple[Any, Any]:
-        gains = controller.gains
-        gains = dataclasses.replace(gains, eps=self.problem.eps_for(gains.k))
-        return dataclasses.replace(controller, gains=gains), reference
+        law = law_of(controller)
+        gains = dataclasses.replace(law.gains, eps=self.problem.eps_for(law.gains.k))
+        return with_law(controller, dataclasses.replace(law, gains=gains)), reference
 
 
 @jax.tree_util.register_dataclass
@@ -129,9 +145,9 @@ class SwitchingRate:
     rate: jax.Array
 
     def __call__(self, controller: Any, reference: Any) -> tuple[Any, Any]:
-        gains = controller.gains
-        gains = dataclasses.replace(gains, eps=gains.k / self.rate)
-        return dataclasses.replace(controller, gains=gains), reference
+        law = law_of(controller)
+        gains = dataclasses.replace(law.gains, eps=law.gains.k / self.rate)
+        return with_law(controller, dataclasses.replace(law, gains=gains)), reference
 
 
 # ---------------------------------------------------------------------------------------
@@ -405,19 +421,20 @@ def as_controller(problem: TuningProblem, base: Any = None) -> Any:
     if base is None:
         return problem.controller
     if isinstance(base, jf.SMCGains):
-        if not isinstance(getattr(problem.controller, "gains", None), jf.SMCGains):
+        law = law_of(problem.controller)
+        if not isinstance(getattr(law, "gains", None), jf.SMCGains):
             raise ValueError(
                 f"gains given, but problem.controller ({type(problem.controller).__name__}) has no SMC gains"
             )
-        return dataclasses.replace(problem.controller, gains=base)
+        return with_law(problem.controller, dataclasses.replace(law, gains=base))
     if not callable(base):
         raise ValueError(f"expected a jf.Controller or jf.SMCGains, got {type(base).__name__}")
     return base
 
 
 def smc_gains(controller: Any) -> jf.SMCGains | None:
-    """The controller's ``jf.SMCGains`` (``controller.gains``), or None if it has none."""
-    gains = getattr(controller, "gains", None)
+    """The controller's ``jf.SMCGains`` (``controller.gains``, or its law's), or None if it has none."""
+    gains = getattr(law_of(controller), "gains", None)
     return gains if isinstance(gains, jf.SMCGains) else None
 
 
@@ -440,6 +457,7 @@ def gain_space(
     lam_bounds: tuple[float, float] = (1e-3, math.inf),
     k_span: float = 1e6,
     rate_limit: Any = None,
+    rate_floor: Any = 1.0,
     extra: Sequence[Any] = (),
 ) -> Space:
     """The search space of a SMC controller's gains around ``base``.
@@ -460,6 +478,7 @@ def gain_space(
         rate_limit: largest λ and k/ε [1/s], a scalar or one per channel (default and cap:
             ``problem.rate_limit()``, half RK4's limit / dt), e.g. tighter for a channel whose
             loop gain the plant amplifies (``tuning.structures``: the collocated hub).
+        rate_floor: smallest k/ε [1/s] searched with ``tune_eps``, a scalar or one per channel (1).
         extra: more leaves to search (``Leaf`` entries or paths, e.g. the reference's duration).
 
     Raises:
@@ -493,7 +512,7 @@ def gain_space(
     # k/eps at the start: their own eps when eps is tuned (a run continued from tuned gains
     # starts where they are) or fixed, else the rule's.
     rates = k0 / (eps0 if (tune_eps or fixed) else np.asarray(problem.eps_for(k0)))
-    switching = getattr(controller, "switching", None)
+    switching = getattr(law_of(controller), "switching", None)
     # A relative 1e-9 of slack: gains tuned up to the bound come back with k/eps = bound up to round-off.
     slack = rate_max * (1.0 + 1e-9)
     if np.any(lam0 > slack) or (switching != "sign" and np.any(rates > slack)):
@@ -505,14 +524,19 @@ def gain_space(
     k_hi = k0 * k_span
     if fixed and not tune_eps and switching != "sign":
         k_hi = np.minimum(k_hi, rate_max * eps0)  # a fixed eps bounds k through the switching rate k/eps
+    at = law_path(controller)
     select = [
-        Leaf("controller.gains.lam", mask=free[0], log=True, bounds=(lam_lo, lam_hi)),
-        Leaf("controller.gains.k", mask=free[1], log=True, bounds=(k0 / k_span, np.maximum(k_hi, k0))),
+        Leaf(f"{at}.gains.lam", mask=free[0], log=True, bounds=(lam_lo, lam_hi)),
+        Leaf(f"{at}.gains.k", mask=free[1], log=True, bounds=(k0 / k_span, np.maximum(k_hi, k0))),
     ]
     tie: Any = None
     if tune_eps:
         tie = SwitchingRate(jnp.asarray(rates, dtype=jnp.result_type(gains.k)))
-        select.append(Leaf("tie.rate", log=True, bounds=(1.0, rate_max)))  # 1 <= k/eps <= rate_max
+        floor = np.broadcast_to(np.asarray(rate_floor, dtype=float), (n,)).copy()
+        if np.any(rates < floor * (1 - 1e-9)) or np.any(floor >= rate_max):
+            raise ValueError(f"the switching rates k/eps {rates.tolist()} 1/s must start within [rate_floor, "
+                             f"rate_limit] = [{floor.tolist()}, {np.asarray(rate_max).tolist()}]")  # fmt: skip
+        select.append(Leaf("tie.rate", log=True, bounds=(floor, rate_max)))  # floor <= k/eps <= rate_max
     elif not fixed:
         tie = EpsFollowsK(problem)
     select.extend(extra)

@@ -116,7 +116,11 @@ class Stepper:
         self.risk, self.cvar_alpha, self.chunk_size = risk, cvar_alpha, int(chunk_size)
         self.evaluate_fn = evaluate if evaluate_fn is None else evaluate_fn
         self.gradient = resolve_gradient(
-            gradient, space.n_params, robust=plants is not None, custom_cost=self.evaluate_fn is not evaluate
+            gradient,
+            space.n_params,
+            robust=plants is not None,
+            custom_cost=self.evaluate_fn is not evaluate,
+            sampled=problem.sampled,
         )
         self.traces = 0
         self._jit = jax.jit(self._step)

@@ -18,6 +18,14 @@ with the gains.
 ``slew_problem(structure, reference)`` is the job of a structure: the paper's 40 s horizon
 for a step, a slew-sized horizon and the slew-time cost otherwise. ``structure_space`` is
 its search space. README, "Choosing a controller", compares them.
+
+``slew_problem(..., realtime=True)`` puts the job in the real-time loop (README, "The real-time
+loop"): sampled at ``REALTIME_PERIOD`` with ``REALTIME_DELAY`` sample of delay, read through
+``realtime_sensors`` (a 16384-count encoder, a tachometer, piezo films on the PZT patches), and
+judged on a truth plant of ``TRUTH_MODES`` modes. Each structure then runs from its sensors as a
+``jf.OutputFeedback``: ``collocated`` on a ``jf.HubEstimator`` (the tachometer's rate through a
+low-pass on its deviation from the slew's rate), every other structure on a steady-state Kalman
+filter of the design model (``jf.Observer.kalman``: LQR becomes LQG).
 """
 
 from __future__ import annotations
@@ -33,7 +41,7 @@ import numpy as np
 import jaxflex as jf
 
 from .problem import CostWeights, TuningProblem, default_problem
-from .space import Leaf, Space, gain_space
+from .space import Leaf, Space, gain_space, law_of, law_path, with_law
 
 STRUCTURES = ("decoupled", "joint", "collocated", "partial", "lqr")
 REFERENCES = jf.references.REFERENCE_KINDS
@@ -49,6 +57,59 @@ SLEW_DT = 5e-4
 SLEW_DURATION = 0.8
 #: Bounds of the slew duration the tuner searches [s].
 DURATION_BOUNDS = (0.2, 1.2)
+
+#: The real-time loop of ``jaxflex tune``: sample period [s], computation delay [samples].
+REALTIME_PERIOD = 1e-3
+REALTIME_DELAY = 1
+#: Its sensors: encoder counts per revolution, tachometer noise [rad/s (1 sigma)], piezo films
+#: on the paper's PZT patches [m], their gain [V per unit strain] and noise [V (1 sigma)].
+ENCODER_COUNTS = 16384
+TACH_STD = 0.01
+FILMS = ((0.100, 0.125), (0.150, 0.175))
+FILM_GAIN = 1e4
+FILM_STD = 1e-3
+#: The truth plant's modes (the design model keeps 2).
+TRUTH_MODES = 4
+#: In the real-time loop the joint's λ and k/ε are searched from this floor [1/s] up: the feedback
+#: that holds the joint on a mismatched plant. A nominal tune would drive it to 0 (the nominal truth
+#: plant, fed forward exactly, needs none) and fail half the Monte Carlo plants (README, "The
+#: real-time loop").
+REALTIME_MIN_RATE = 5.0
+#: The collocated law's rate filter [rad/s]: a first-order low-pass on the tachometer's deviation
+#: from the slew's rate (the hub's light inertia needs the roll-off in a sampled, delayed loop).
+HUB_RATE_CUTOFF = 20.0
+
+
+def realtime_sensors(key: Any = None, *, films: Any = FILMS) -> jf.Sensors:
+    """The real-time loop's sensors (``ENCODER_COUNTS``, ``TACH_STD``, ``FILMS``)."""
+    return jf.Sensors.create(
+        jax.random.key(0) if key is None else key,
+        encoder_counts=ENCODER_COUNTS,
+        tach_std=TACH_STD,
+        films=films,
+        film_gain=FILM_GAIN,
+        film_std=FILM_STD,
+    )
+
+
+def realtime_implementation(
+    period: float = REALTIME_PERIOD, delay: int = REALTIME_DELAY, sensors: jf.Sensors | None = None
+) -> jf.Sampled:
+    """The real-time target's implementation: ``jf.Sampled(period, delay, sensors)``, RK4 between samples."""
+    return jf.Sampled(sensors=realtime_sensors() if sensors is None else sensors, period=period, delay=delay)
+
+
+def output_feedback(structure: str, law: Any, model: jf.Model, implementation: jf.Sampled,
+                    cutoff: float = HUB_RATE_CUTOFF) -> jf.OutputFeedback:  # fmt: skip
+    """``law`` run from the implementation's sensors: ``collocated`` on a ``jf.HubEstimator``, every
+    other structure on the design model's steady-state Kalman filter."""
+    sensors, period = implementation.sensors, implementation.period
+    if structure == "collocated":
+        rate = "tachometer" if sensors.tachometer else "difference"
+        estimator = jf.HubEstimator.create(model, period, rate=rate, cutoff=cutoff)
+    else:
+        estimator = jf.Observer.kalman(model, sensors, period)
+    return jf.OutputFeedback.build(law, estimator, delay=implementation.delay, n_inputs=model.n_inputs)
 
 
 def hub_inertia_ratio(model: jf.Model) -> float:
@@ -98,9 +159,18 @@ def starting_gains(structure: str, model: jf.Model, dt: float) -> jf.SMCGains | 
 
 
 def build_structure(
-    structure: str, model: jf.Model, gains: Any = None, switching: str = "tanh", *, dt: float = SLEW_DT
-):
-    """The controller of ``structure`` on ``model`` (``gains``: its SMC gains, default ``starting_gains``)."""
+    structure: str, model: jf.Model, gains: Any = None, switching: str = "tanh", *, dt: float = SLEW_DT,
+    implementation: Any = None,
+):  # fmt: skip
+    """The controller of ``structure`` on ``model`` (``gains``: its SMC gains, default ``starting_gains``);
+    with a ``jf.Sampled`` implementation that has sensors, run from them (``output_feedback``)."""
+    law = _build_law(structure, model, gains, switching, dt)
+    if isinstance(implementation, jf.Sampled) and implementation.sensors is not None:
+        return output_feedback(structure, law, model, implementation)
+    return law
+
+
+def _build_law(structure: str, model: jf.Model, gains: Any, switching: str, dt: float):
     if structure == "decoupled":
         return jf.DecoupledSMC.build(model, gains, switching)
     if structure == "joint":
@@ -141,9 +211,16 @@ def slew_problem(
     params: jf.LinkParams | None = None,
     n_elements: int = 40,
     model: jf.Model | None = None,
+    realtime: bool = False,
+    truth_modes: int = TRUTH_MODES,
+    implementation: jf.Sampled | None = None,
     **overrides: Any,
 ) -> TuningProblem:
     """The tuning job of ``structure`` tracking a ``reference`` slew of ``slew_deg``.
+
+    ``realtime=True`` (or an ``implementation``) puts it in the real-time loop: the controller
+    sampled as ``implementation`` says (default ``realtime_implementation()``), run from its
+    sensors (``output_feedback``) and judged on ``jf.truth_model(params, truth_modes)``.
 
     A step (``reference="step"``) is the paper's job (``default_problem``: 40 s horizon, the
     settle-time cost). A slew gets a horizon of ``SLEW_T_FINAL`` s at dt = ``SLEW_DT`` s,
@@ -153,6 +230,15 @@ def slew_problem(
     fields.
     """
     check_names(structure, reference)
+    if realtime or implementation is not None:
+        impl = realtime_implementation() if implementation is None else implementation
+        if not isinstance(impl, jf.Sampled):
+            raise ValueError(f"implementation must be a jf.Sampled, got {type(impl).__name__}")
+        problem = slew_problem(
+            structure, reference, slew_deg=slew_deg, duration_s=duration_s, switching=switching, gains=gains,
+            params=params, n_elements=n_elements, model=model, **overrides,
+        )  # fmt: skip
+        return realtime_problem(problem, structure, impl, params=params, truth_modes=truth_modes)
     if reference == "step":
         controller = structure if structure in ("decoupled", "joint") else None
         problem = default_problem(
@@ -186,12 +272,43 @@ def slew_problem(
     return problem
 
 
+def realtime_problem(
+    problem: TuningProblem,
+    structure: str,
+    implementation: jf.Sampled,
+    *,
+    params: jf.LinkParams | None = None,
+    truth_modes: int = TRUTH_MODES,
+) -> TuningProblem:
+    """``problem`` (a structure's job) moved into the real-time loop: its law run from the sensors
+    (``output_feedback``), sampled as ``implementation`` says, judged on a truth plant of
+    ``truth_modes`` modes built from ``params`` (default the paper's; checked against the model)."""
+    model = problem.model
+    params = jf.LinkParams.paper() if params is None else params
+    n_elements = int(model.nodal.shape[0]) // 2 - 1
+    truth = jf.truth_model(params, truth_modes, max(n_elements, jf.plant.min_elements(truth_modes)))
+    if truth_modes < model.n_modes:
+        raise ValueError(f"truth_modes must be >= the model's {model.n_modes} modes, got {truth_modes}")
+    if int(truth.nodal.shape[0]) // 2 - 1 == n_elements:
+        gap = float(np.max(np.abs(np.asarray(jf.truncate(truth, model.n_modes).omega) - np.asarray(model.omega))))
+        if gap > 1e-6 * float(np.max(np.asarray(model.omega))):
+            raise ValueError(
+                "realtime: the truth plant's first modes differ from the model's: give the params the model was "
+                "built from (slew_problem(..., params=...))"
+            )
+    law = problem.controller
+    controller = output_feedback(structure, law, model, implementation) if implementation.sensors else law
+    problem = problem.replace(controller=controller, implementation=implementation, plant=truth)
+    problem.validate()
+    return problem
+
+
 @dataclasses.dataclass(frozen=True)
 class LQRGain:
     """Tie of an ``jf.LQR``: its gain K recomputed from the searched ``log_q`` and ``log_r``."""
 
     def __call__(self, controller: Any, reference: Any) -> tuple[Any, Any]:
-        return controller.with_weights(), reference
+        return with_law(controller, law_of(controller).with_weights()), reference
 
 
 def duration_leaves(reference: Any) -> list[Leaf]:
@@ -214,21 +331,59 @@ def structure_space(
     slew's duration T when ``tune_duration``. ``kwargs`` go to ``gain_space``.
     """
     extra = duration_leaves(problem.reference) if tune_duration else []
-    ctrl = problem.controller
+    ctrl = law_of(problem.controller)
+    at = law_path(problem.controller)
+    estimator = getattr(problem.controller, "estimator", None)
+    if isinstance(estimator, jf.HubEstimator) and np.isfinite(float(estimator.cutoff)):
+        # the rate filter's cut-off, from a few rad/s to the sampling's Nyquist rate pi / T_s
+        nyquist = math.pi / float(estimator.period)
+        extra = [*extra, Leaf("controller.estimator.cutoff", log=True, bounds=(2.0, nyquist), label="cutoff")]
     if isinstance(ctrl, jf.LQR):
         lq, lr = np.asarray(ctrl.log_q, float), np.asarray(ctrl.log_r, float)
         select = [
-            Leaf("controller.log_q", log=False, bounds=(lq - 10.0, lq + 10.0), label="log_q"),
-            Leaf("controller.log_r", log=False, bounds=(lr - 10.0, lr + 10.0), label="log_r"),
+            Leaf(f"{at}.log_q", log=False, bounds=(lq - 10.0, lq + 10.0), label="log_q"),
+            Leaf(f"{at}.log_r", log=False, bounds=(lr - 10.0, lr + 10.0), label="log_r"),
             *extra,
         ]
         return Space.build(problem, select, tie=LQRGain())
     if isinstance(ctrl, (jf.CollocatedSMC, jf.PartialSMC)):
         n = int(np.shape(ctrl.gains.lam)[-1])
         limit = np.full(n, problem.rate_limit())
-        limit[0] = hub_rate_limit(problem)
+        limit[0] = sampled_hub_rate_limit(problem) if problem.sampled else hub_rate_limit(problem)
         kwargs.setdefault("rate_limit", limit)
+        if problem.sampled:
+            floor = np.ones(n)
+            floor[0] = REALTIME_MIN_RATE
+            kwargs.setdefault("rate_floor", floor)
+            kwargs.setdefault("lam_bounds", (REALTIME_MIN_RATE, math.inf))
     return gain_space(problem, tune_eps=tune_eps, extra=extra, **kwargs)
+
+
+def sampled_hub_rate_limit(problem: TuningProblem, top: float = 200.0) -> float:
+    """Largest λ = k/ε [1/s] of the joint channel for which the sampled loop stays stable on the truth
+    plant (bisection on the spectral radius of its one-period matrix, ``jf.sampled_spectral_radius``,
+    the other settings at their starting values), at most ``problem.rate_limit()``: in the real-time
+    loop this bound, not RK4's, limits the hub's gains."""
+    cap = min(float(top), problem.rate_limit())
+    ctrl = problem.controller
+
+    def stable(rate: float) -> bool:
+        law = law_of(ctrl)
+        g = law.gains
+        lam = jnp.asarray(g.lam).at[0].set(rate)
+        eps = jnp.asarray(g.eps).at[0].set(jnp.asarray(g.k)[0] / rate)
+        law = dataclasses.replace(law, gains=dataclasses.replace(g, lam=lam, eps=eps))
+        c = with_law(ctrl, law)
+        r = jf.sampled_spectral_radius(problem.truth, c, problem.implementation, design_modes=problem.model.n_modes)
+        return r < 1.0 - 1e-9
+
+    if stable(cap):
+        return cap
+    lo, hi = 0.0, cap
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if stable(mid) else (lo, mid)
+    return lo
 
 
 def reference_report(reference: Any) -> dict[str, Any]:

@@ -381,8 +381,7 @@ def tune(
     if space.n_params == 0:
         raise ValueError("nothing to tune: the space selects no free entry")
     initial_controller, initial_reference = space.unflatten(space.initial())
-    u_limit = problem.limits if problem.saturate else None
-    jf.check_step_size(problem.model, initial_controller, float(problem.dt), u_limit)
+    problem.check_loop(initial_controller)
     stepper = Stepper(
         problem, space, optimizer=optimizer, learning_rate=learning_rate, lr_decay=lr_decay, plants=plants,
         risk=risk, cvar_alpha=cvar_alpha, chunk_size=chunk_size, evaluate_fn=evaluate_fn, gradient=gradient,

@@ -164,6 +164,9 @@ class Observer:
                                  "of (I - L C_y) Phi, which must be < 1")  # fmt: skip
         return obs
 
+    def replace(self, **changes: Any) -> Observer:
+        return dataclasses.replace(self, **changes)
+
     def error_radius(self) -> float:
         """max |eig((I - L C_y) Phi)|: the estimation error's rate per sample (< 1: it converges)."""
         E = (np.eye(self.Phi.shape[0]) - np.asarray(self.L) @ np.asarray(self.C_y)) @ np.asarray(self.Phi)
@@ -211,6 +214,9 @@ class HubEstimator:
         dtype = jnp.result_type(model.A)
         return cls(jnp.asarray(period, dtype), jnp.asarray(cutoff, dtype), jnp.asarray(model.length, dtype),
                    model.n_states, rate)  # fmt: skip
+
+    def replace(self, **changes: Any) -> HubEstimator:
+        return dataclasses.replace(self, **changes)
 
     def alpha(self) -> jax.Array:
         return -jnp.expm1(-self.cutoff * self.period)

@@ -12,8 +12,9 @@ from ._model import MAX_ELEMENTS as MAX_ELEMENTS
 from ._model import MAX_MODES as MAX_MODES
 from ._model import Model as Model
 from ._model import build_model as build_model
+from ._model import min_elements as min_elements
 from ._model import truth_model as truth_model
 from ._params import LinkParams as LinkParams
 from ._rig import Rig as Rig
 
-__all__ = ["MAX_ELEMENTS", "MAX_MODES", "LinkParams", "Model", "Rig", "build_model", "truth_model"]
+__all__ = ["MAX_ELEMENTS", "MAX_MODES", "LinkParams", "Model", "Rig", "build_model", "min_elements", "truth_model"]

@@ -59,6 +59,7 @@ class BatchConfig:
     n_modes: int
     cross: bool
     tip_tol_m: float = 1e-4  # the tip band of the slew time [m]
+    truth_modes: int = 0  # > n_modes: each sample's plant is its truth model with this many modes
 
 
 @jax.tree_util.register_dataclass
@@ -71,12 +72,15 @@ class Shared:
         reference: the ``jf.Reference`` it tracks.
         u_limit: saturation of the applied voltages [V] per input (``None``: none).
         noise_std: sensor-noise standard deviation per state (``None``: noiseless).
+        implementation: ``jf.Continuous()`` or ``jf.Sampled(...)``; a sampled loop's sensors get each
+            sample's own noise key (folded into theirs).
     """
 
     controller: Any
     reference: Any
     u_limit: jax.Array | None
     noise_std: jax.Array | None
+    implementation: Any = dataclasses.field(default_factory=jf.Continuous)
 
 
 @jax.tree_util.register_dataclass
@@ -128,18 +132,28 @@ def items_of(samples: Samples, nominal: jf.LinkParams | None = None) -> Items:
 
 
 def build_plant(cfg: BatchConfig, params: jf.LinkParams) -> jf.Model:
-    """The model of one sample's parameters (pure JAX)."""
+    """The model of one sample's parameters (pure JAX): its truth model with ``cfg.truth_modes`` modes
+    when that is more than the design model's."""
+    if cfg.truth_modes > cfg.n_modes:
+        return jf.truth_model(params, cfg.truth_modes, cfg.n_elements, pzt_cross_stiffness=cfg.cross)
     return jf.build_model(params, cfg.n_elements, cfg.n_modes, pzt_cross_stiffness=cfg.cross)
 
 
 def run_one(cfg: BatchConfig, shared: Shared, plant: jf.Model, item: Items) -> tuple[jf.Metrics, jax.Array]:
     """(``jf.Metrics``, input-gain error) of one sample on its plant (pure JAX)."""
     dtype = plant.M.dtype
-    n_q = 1 + cfg.n_modes
+    n_q = 1 + plant.n_modes
     # An initial tip deflection in the first mode: phi_1(L) a_1 = tip.
     x0 = jnp.zeros(2 * n_q, dtype).at[1].set(item.tip_deflection / plant.phi_tip[0])
     disturbance = jnp.zeros(n_q, dtype).at[0].set(item.disturbance_torque) if cfg.disturbed else None
     noise = jf.SensorNoise(item.noise_key, item.noise_on * shared.noise_std) if cfg.noisy else None
+    implementation = shared.implementation
+    sensors = getattr(implementation, "sensors", None)
+    if sensors is not None:  # each sample's own sensor noise
+        key = jax.random.fold_in(jax.random.wrap_key_data(sensors.key_data), item.noise_key[0])
+        key = jax.random.fold_in(key, item.noise_key[-1])
+        implementation = implementation.replace(sensors=sensors.replace(key_data=jax.random.key_data(key)))
+        noise = None
     run = functools.partial(
         jf.simulate,
         plant,
@@ -152,6 +166,7 @@ def run_one(cfg: BatchConfig, shared: Shared, plant: jf.Model, item: Items) -> t
         disturbance=disturbance,
         noise=noise,
         unroll=cfg.unroll,
+        implementation=implementation,
     )
     if cfg.engine == "stream":
         metrics = run(record=jf.RunningMetrics(cfg.tol, cfg.explode_m, tip_tol_m=cfg.tip_tol_m))

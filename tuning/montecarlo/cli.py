@@ -198,6 +198,9 @@ def _check_dt(problem, option: str) -> None:
             f"{problem.t_final / problem.dt:.3g} steps, more than the {MAX_STEPS} (2**31 - 1) a run takes"
         )
     u_limit = problem.limits if problem.saturate else None
+    if problem.sampled:
+        problem.check_loop()
+        return
     try:
         jf.check_step_size(problem.model, problem.controller, float(problem.dt), u_limit)
     except ValueError as exc:

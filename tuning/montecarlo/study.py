@@ -33,7 +33,14 @@ def check_controller(controller: Any, problem: TuningProblem) -> None:
     if hasattr(controller, "validate"):
         controller.validate(model)
     dtype = jnp.result_type(model.A)
-    u, _ = jax.eval_shape(controller, jnp.zeros((), dtype), jnp.zeros(model.n_states, dtype), problem.reference)
+    if getattr(controller, "stateful", False):  # a sampled loop's law: one update from its first state
+        n_y = problem.implementation.sensors.n_measurements if getattr(controller, "reads_sensors", False) else None
+        y = jnp.zeros(model.n_states if n_y is None else n_y, dtype)
+        state = jax.eval_shape(controller.init, y)
+        state = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), state)
+        _, u, _ = jax.eval_shape(controller.update, state, jnp.zeros((), dtype), y, problem.reference)
+    else:
+        u, _ = jax.eval_shape(controller, jnp.zeros((), dtype), jnp.zeros(model.n_states, dtype), problem.reference)
     if tuple(u.shape) != (model.n_inputs,):
         raise ValueError(
             f"controller(t, x, reference) must return u of shape ({model.n_inputs},) (one voltage per input), "
@@ -158,7 +165,7 @@ def monte_carlo(
         noise_std = uncertainty.noise_vector(model.n_states)
     u_limit = jnp.asarray(problem.limits, dtype) if problem.saturate else None
     # The one step-size check (RK4's stability on the linearised nominal loop), before any batch.
-    jf.check_step_size(model, controller, float(problem.dt), u_limit)
+    problem.check_loop(controller)
     n_elements = int(model.nodal.shape[0]) // 2 - 1
     cross = bool(pzt_cross_stiffness)
     _check_nominal(problem, nominal_params, n_elements, cross)
@@ -177,12 +184,14 @@ def monte_carlo(
         n_elements=n_elements,
         n_modes=model.n_modes,
         cross=cross,
+        truth_modes=problem.truth.n_modes if problem.truth.n_modes > model.n_modes else 0,
     )
     shared = Shared(
         controller=controller,
         reference=problem.reference,
         u_limit=u_limit,
         noise_std=None if noise_std is None else jnp.asarray(noise_std, dtype),
+        implementation=problem.implementation,
     )
     devs = resolve_devices(devices)
     n = len(samples)
@@ -219,7 +228,7 @@ def monte_carlo(
     per_sample = {k: v[:n] for k, v in metrics.items()}
     per_sample["index"] = np.asarray(samples.index)
     deviation = {k: np.asarray(v) for k, v in samples.deviation.items()}
-    summary = summarize(per_sample, deviation, spec, t_final, model.n_modes)
+    summary = summarize(per_sample, deviation, spec, t_final, problem.truth.n_modes)
     summary.update(
         t_final=t_final,
         dt=float(problem.dt),
