@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.flatten_util
@@ -73,6 +73,8 @@ class Sampled:
         integrator: the plant between samples: ``"rk4"`` at dt (default) or ``"exact"`` (its
             matrix exponential over dt: exact for the linear plant, no step-size limit) (static).
     """
+
+    INTEGRATORS: ClassVar[tuple[str, ...]] = INTEGRATORS
 
     sensors: Sensors | None = None
     period: float = dataclasses.field(default=1e-3, metadata=dict(static=True))

@@ -42,7 +42,7 @@ from .export import write_controller
 from .gradient import FORWARD_MAX_PARAMS
 from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
 from .report import format_table, plot_history, plot_response, plot_sweep
-from .space import gain_space, get_path, smc_gains
+from .space import gain_space, get_path, law_of, smc_gains
 from .structures import REFERENCES, STRUCTURES, is_paper_job, reference_report, structure_space
 from .sweep import leaf_names, parse_name, sweep
 from .tuner import gains_from_dict, summarize, tune
@@ -182,6 +182,28 @@ def _describe_rig(rig: jf.Rig, model: jf.Model) -> str:
     )
 
 
+def _switching(problem) -> str:
+    return getattr(law_of(problem.controller), "switching", None) or "no"
+
+
+def describe_loop(problem) -> str:
+    """One line on the loop a problem's controller runs in (README, "The real-time loop")."""
+    impl = problem.implementation
+    if not problem.sampled:
+        return "loop: continuous (the idealised loop: the law at every RK4 stage on the exact state)"
+    s = impl.sensors
+    parts = [f"sampled every {impl.period * 1e3:g} ms, {impl.delay} sample(s) of delay"]
+    if s is not None:
+        enc = f"{s.encoder_counts}-count encoder" if s.encoder_counts else "exact angle"
+        tach = f"tachometer ({float(s.tach_std):g} rad/s noise)" if s.tachometer else "rate from differences"
+        parts.append(f"{enc}, {tach}, {s.n_films} film(s)")
+    est = getattr(problem.controller, "estimator", None)
+    if est is not None:
+        parts.append(f"{type(est).__name__}")
+    parts.append(f"truth plant of {problem.truth.n_modes} modes (design model {problem.model.n_modes})")
+    return "loop: " + "; ".join(parts)
+
+
 def _inputs(problem) -> list[str]:
     return ["motor"] + [f"pzt{i + 1}" for i in range(problem.model.n_inputs - 1)]
 
@@ -207,8 +229,15 @@ def _run_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"{what} runs no optimiser step, and without --resume there is no checkpoint: give at least 1")
     structure = args.controller or cfg["problem"]["controller"]
     reference = args.reference or cfg["problem"]["reference"]
-    problem = problem_from_config(cfg, structure, reference)
+    if getattr(args, "implementation", None) is not None:
+        cfg["realtime"]["implementation"] = args.implementation
     paper = is_paper_job(structure, reference)
+    if paper and args.implementation == "sampled":
+        raise ValueError(
+            "--implementation sampled: the paper's job (decoupled or joint on a step) runs in the continuous loop it "
+            "was designed in (its decoupling gains reach 1e9 V/m); the slew jobs run sampled"
+        )
+    problem = problem_from_config(cfg, structure, reference)
     if not paper:
         for key in ("free_lam", "free_k"):
             if any(not v for v in kwargs.pop(key)):
@@ -236,9 +265,10 @@ def _run_tune(args: argparse.Namespace) -> int:
         print(f"jaxflex tune: rig of {args.config}: {_describe_rig(cfg['rig'], problem.model)}")
     print(
         f"jaxflex tune: {structure} controller, {reference} reference, slew {cfg['problem']['slew_deg']:g} deg, "
-        f"horizon {problem.t_final:g} s, dt {problem.dt:g} s, {problem.switching or 'no'} switching, "
+        f"horizon {problem.t_final:g} s, dt {problem.dt:g} s, {_switching(problem)} switching, "
         f"limits {problem.limits.tolist()} V, {kwargs['optimizer']}, {kwargs['iterations']} iterations"
     )
+    print(f"jaxflex tune: {describe_loop(problem)}")
     t_setup = time.perf_counter() - t0
     result = tune(problem, checkpoint_path=out / "checkpoint.json", resume=args.resume, progress=not args.quiet,
                   **kwargs)  # fmt: skip
@@ -267,17 +297,23 @@ def _run_tune(args: argparse.Namespace) -> int:
     plot_history(result.history, out / "cost_history.png", problem.limits)
     u_limit = problem.limits if problem.saturate else None
     write_controller(out / "controller.json", problem, result.controller, result.reference, rig=cfg["rig"])
-    jf.io.atomic_write_json(
-        out / "history.json",
-        {
-            **_history_record(result, s),
+    if problem.sampled:
+        loop_record = {
+            "loop": describe_loop(problem),
+            "tuned_spectral_radius": jf.sampled_spectral_radius(
+                problem.truth, result.controller, problem.implementation, design_modes=problem.model.n_modes
+            ),
+        }
+    else:
+        loop_record = {
             "tuned_max_rate_times_dt": _max_rate(result.controller) * problem.dt,
             "tuned_max_stable_dt_s": jf.max_stable_dt(problem.model, result.controller, u_limit),
-        },
-    )
+        }
+    jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), **loop_record})
     summary = {
         **_summary_header(problem, s["initial"], s["tuned"], s["iterations"]),
         **job,
+        "loop": describe_loop(problem),
         "reference_tuned": reference_report(result.reference),
         "at_bounds": at_bounds,
         # Setup, optimisation (earlier sessions of a resumed run included), re-simulation, plots.
@@ -616,6 +652,13 @@ def register(subparsers) -> None:
         "on one plant), forward or reverse; the same gradient to round-off",
     )
     p.add_argument("--tune-eps", action="store_true", help="also tune each channel's switching rate k/eps")
+    p.add_argument(
+        "--implementation",
+        choices=("sampled", "continuous"),
+        help="override realtime.implementation: sampled (default for a slew job: 1 kHz, one sample of delay, "
+        "encoder, tachometer and films, on a 4-mode truth plant) or continuous (the idealised loop: the law at "
+        "every RK4 stage on the exact state of the 2-mode model; the paper's job always)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     r = p.add_argument_group("robust tuning")
     r.add_argument(

@@ -28,6 +28,17 @@ the per-channel lists below. Example::
     iterations = 150
     optimizer = "adam"
     free_lam = [true, true, true]
+
+    [realtime]            # the real-time loop of a slew job (README, "The real-time loop")
+    implementation = "sampled"
+    period_s = 1e-3
+    delay = 1             # samples
+    truth_modes = 4
+
+    [sensors]
+    encoder_counts = 16384
+    tach_std = 0.01       # rad/s
+    films = [[0.100, 0.125], [0.150, 0.175]]   # m (default: on the rig's PZT patches)
 """
 
 from __future__ import annotations
@@ -40,6 +51,7 @@ import tomllib
 from collections.abc import Callable
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -48,11 +60,18 @@ import jaxflex as jf
 from .problem import EPS_RULES, CostWeights, TuningProblem, default_problem
 from .structures import (
     DURATION_BOUNDS,
+    ENCODER_COUNTS,
+    FILM_GAIN,
+    FILM_STD,
     MAIN_REFERENCE,
     MAIN_STRUCTURE,
+    REALTIME_DELAY,
+    REALTIME_PERIOD,
     REFERENCES,
     SLEW_DURATION,
     STRUCTURES,
+    TACH_STD,
+    TRUTH_MODES,
     is_paper_job,
     slew_problem,
     slew_weights,
@@ -103,7 +122,20 @@ def _list(item: Callable[[str, Any], Any], n: int, *, scalar_ok: bool = False):
 
 _POS = _num(0.0, 1e6, lo_open=True)
 #: The sections of a config besides ``[plant]`` (``jaxflex.Rig``, validated by ``Rig.from_table``).
-SECTIONS = ("plant", "problem", "limits", "cost", "tuner", "initial")
+SECTIONS = ("plant", "problem", "limits", "cost", "tuner", "initial", "realtime", "sensors")
+IMPLEMENTATIONS = ("sampled", "continuous")
+
+
+def _films(name: str, v: Any) -> list:
+    if not isinstance(v, list) or any(not isinstance(f, list) or len(f) != 2 for f in v):
+        raise ValueError(f"config key {name} must be a list of [r_s, r_e] pairs [m], got {v!r}")
+    out = []
+    for i, (a, b) in enumerate(v):
+        r_s, r_e = _num(0.0, 1e3)(f"{name}[{i}][0]", a), _num(0.0, 1e3)(f"{name}[{i}][1]", b)
+        if not r_s < r_e:
+            raise ValueError(f"config key {name}[{i}] = [{r_s:g}, {r_e:g}] m must have r_s < r_e")
+        out.append([r_s, r_e])
+    return out
 
 
 def schema(n_modes: int = N_MODES, n_patches: int | None = None) -> dict[str, dict[str, tuple[Callable, Any]]]:
@@ -159,6 +191,22 @@ def schema(n_modes: int = N_MODES, n_patches: int | None = None) -> dict[str, di
             "k_span": (_num(1.0, 1e12, lo_open=True), 1e6),
             "checkpoint_every": (_num(1, 100000, integer=True), 10),
             "max_retries": (_num(0, 100, integer=True), 8),
+        },
+        "realtime": {
+            "implementation": (_choice(IMPLEMENTATIONS), "sampled"),
+            "period_s": (_num(0.0, 1.0, lo_open=True), REALTIME_PERIOD),
+            "delay": (_num(0, 1000, integer=True), REALTIME_DELAY),
+            "truth_modes": (_num(1, jf.plant.MAX_MODES, integer=True), TRUTH_MODES),
+            "integrator": (_choice(jf.Sampled.INTEGRATORS), "rk4"),
+        },
+        "sensors": {
+            "encoder_counts": (_num(0, 2**40, integer=True), ENCODER_COUNTS),
+            "tachometer": (_boolean, True),
+            "tach_std": (_num(0.0, 1e6), TACH_STD),
+            "films": (_films, None),
+            "film_gain": (_num(-1e12, 1e12), FILM_GAIN),
+            "film_std": (_num(0.0, 1e6), FILM_STD),
+            "film_z": (_num(0.0, 10.0, lo_open=True), jf.plant.LinkParams.paper().t_b.item() / 2),
         },
         "initial": {
             "lam": (_list(_POS, n_ch), np.asarray(paper.lam, float).tolist()),
@@ -354,6 +402,8 @@ def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> Tuni
         changes["vib_scale_m"] = c["vib_scale_mm"] * 1e-3
     weights = dataclasses.replace(weights, **changes)
     overrides = {k: p[k] for k in ("t_final", "dt", "saturate") if f"problem.{k}" in given}
+    rt = cfg["realtime"]
+    sampled = rt["implementation"] == "sampled"
     return slew_problem(
         structure,
         reference,
@@ -361,10 +411,45 @@ def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> Tuni
         duration_s=p["duration_s"],
         switching=p["switching"],
         model=config_model(cfg),
+        params=cfg["rig"].params,
         u_limit=tuple([lim["motor_V"], *lim["pzt_V"]]),
         weights=weights,
         spec=jf.Spec(settle_tol=c["settle_tol"]),
+        implementation=config_implementation(cfg) if sampled else None,
+        truth_modes=rt["truth_modes"],
         **overrides,
+    )
+
+
+def config_sensors(cfg: dict) -> jf.Sensors:
+    """The ``[sensors]`` of a validated config (films default to the rig's PZT patches' footprints)."""
+    s, params = cfg["sensors"], cfg["rig"].params
+    films = s["films"]
+    if films is None:
+        films = np.stack([np.asarray(params.r_s, float), np.asarray(params.r_e, float)], axis=1).tolist()
+    length = float(np.asarray(params.L))
+    for i, (r_s, r_e) in enumerate(films):
+        if r_e > length:
+            raise ValueError(
+                f"config key sensors.films[{i}] = [{r_s:g}, {r_e:g}] m lies beyond the beam (L = {length:g} m)"
+            )
+    return jf.Sensors.create(
+        jax.random.key(0),
+        encoder_counts=s["encoder_counts"],
+        tachometer=s["tachometer"],
+        tach_std=s["tach_std"],
+        films=films,
+        film_gain=s["film_gain"],
+        film_std=s["film_std"],
+        film_z=s["film_z"],
+    )
+
+
+def config_implementation(cfg: dict) -> jf.Sampled:
+    """The ``jf.Sampled`` of a validated config's ``[realtime]`` and ``[sensors]``."""
+    rt = cfg["realtime"]
+    return jf.Sampled(
+        sensors=config_sensors(cfg), period=rt["period_s"], delay=rt["delay"], integrator=rt["integrator"]
     )
 
 

@@ -13,6 +13,20 @@ the sliding mode command of each channel (``gains``, ``switching``):
 their rates); for the collocated structures they involve the hub angle and rate only.
 ``fields`` holds the jaxflex controller's own arrays by name, so that reading the file back
 rebuilds the very controller that was tuned.
+
+A controller tuned in the real-time loop also has ``implementation`` (README, "The real-time
+loop"): the sample period, the computation delay, the sensors (the measurement matrix C_y on the
+design model, noise levels, the encoder's counts), the truth plant's modes, and the estimator that
+turns the measurement y_k into the state x the law above reads, with its initial state:
+
+    hub (HubEstimator):  theta = y_k[0],  m_k = y_k[1] (tachometer) or (y_k[0] - y_{k-1}[0]) / T_s,
+                         e_k = e_{k-1} + a (m_k - r_1'(t_m) / L - e_{k-1}),  a = 1 - exp(-cutoff T_s),
+                         theta' = e_k + r_1'(t_k) / L,  x = [theta, 0, .., theta', 0, ..]
+                         (t_m = t_k for a tachometer, t_k - T_s / 2 for a difference)
+    observer (Observer): x̄ = Phi x̂_{k-1} + Gamma h_{k-1},  x̂_k = x̄ + L (y_k - C_y x̄),  x = x̂_k
+
+with h_{k-1} = clip(u_{k-1-d}), the command applied over the last period; u_k is computed at t_k
+and applied from t_{k+d} until the next sample.
 """
 
 from __future__ import annotations
@@ -30,6 +44,7 @@ import numpy as np
 
 import jaxflex as jf
 
+from .space import law_of
 from .structures import STRUCTURES, build_structure, reference_report
 
 FORMAT = "jaxflex.controller/1"
@@ -52,7 +67,8 @@ _TYPES = {
 
 
 def structure_of(controller: Any) -> str:
-    """The structure name of a controller (``tuning.structures.STRUCTURES``)."""
+    """The structure name of a controller (``tuning.structures.STRUCTURES``; of its law in output feedback)."""
+    controller = law_of(controller)
     for cls, name in _TYPES.items():
         if type(controller) is cls:
             return name
@@ -66,7 +82,7 @@ def _state_order(n_modes: int) -> list[str]:
 
 def law_matrices(controller: Any, model: jf.Model) -> dict[str, Any]:
     """The law of ``controller`` as matrices of the module docstring's form (numpy arrays)."""
-    c = jax.device_get(controller)
+    c = jax.device_get(law_of(controller))
     n_x, n_in, n_out = model.n_states, model.n_inputs, model.n_outputs
     n_q = n_x // 2
     name = structure_of(controller)
@@ -136,7 +152,7 @@ def controller_record(
     if rig is not None:
         _check_rig(rig, model)
     name = structure_of(controller)
-    gains = getattr(controller, "gains", None)
+    gains = getattr(law_of(controller), "gains", None)
     record = {
         "format": FORMAT,
         "structure": name,
@@ -151,7 +167,7 @@ def controller_record(
         "gains": None
         if gains is None
         else {f: np.asarray(getattr(gains, f), float).tolist() for f in ("lam", "k", "eps")},
-        "switching": getattr(controller, "switching", None),
+        "switching": getattr(law_of(controller), "switching", None),
         "reference": reference_report(reference),
         "u_limit_V": problem.limits.tolist(),
         "dt": float(problem.dt),
@@ -166,9 +182,97 @@ def controller_record(
         },
         "plant": None if rig is None else rig.to_table(),
         "fields": _listify(_fields(controller)),
+        "implementation": implementation_record(problem, controller),
         **extra,
     }
     return record
+
+
+def implementation_record(problem: Any, controller: Any) -> dict[str, Any]:
+    """The ``implementation`` section: how the law runs (module docstring)."""
+    impl = problem.implementation
+    if not isinstance(impl, jf.Sampled):
+        return {"kind": "continuous"}
+    model = problem.model
+    out: dict[str, Any] = {
+        "kind": "sampled",
+        "period_s": impl.period,
+        "delay_samples": impl.delay,
+        "integrator": impl.integrator,
+        "truth_modes": int(problem.truth.n_modes),
+    }
+    s = impl.sensors
+    if s is not None:
+        out["sensors"] = {
+            "measurements": list(s.names()),
+            "encoder_counts": int(s.encoder_counts),
+            "tachometer": bool(s.tachometer),
+            "tach_std_rad_s": float(s.tach_std),
+            "films_m": np.asarray(s.films, float).tolist(),
+            "film_gain_V": np.asarray(s.film_gain, float).tolist(),
+            "film_std_V": np.asarray(s.film_std, float).tolist(),
+            "film_z_m": float(s.film_z),
+            "C_y": np.asarray(s.matrix(model), float).tolist(),
+        }
+    est = getattr(controller, "estimator", None)
+    if isinstance(est, jf.HubEstimator):
+        out["estimator"] = {"kind": "hub", "rate": est.rate, "cutoff_rad_s": float(est.cutoff),
+                            "filter_a": float(est.alpha()), "initial_state": [0.0, 0.0]}  # fmt: skip
+    elif isinstance(est, jf.Observer):
+        out["estimator"] = {"kind": "observer", **{k: np.asarray(getattr(est, k), float).tolist()
+                                                   for k in ("Phi", "Gamma", "C_y", "L", "x0")}}  # fmt: skip
+    if isinstance(controller, jf.OutputFeedback):
+        out["initial_commands_V"] = np.zeros((controller.delay + 1, controller.n_inputs)).tolist()
+    return out
+
+
+def implementation_from(record: dict, model: jf.Model) -> tuple[Any, int]:
+    """(the ``jf.Sampled`` or ``jf.Continuous`` of a record's ``implementation``, the truth plant's modes)."""
+    impl = record.get("implementation") or {"kind": "continuous"}
+    if not isinstance(impl, dict):
+        raise ValueError(f"implementation must be a JSON object, got {_show(impl)} ({_kind_of(impl)})")
+    kind = impl.get("kind")
+    if kind == "continuous":
+        return jf.Continuous(), model.n_modes
+    if kind != "sampled":
+        raise ValueError(f"implementation.kind must be 'sampled' or 'continuous', got {kind!r}")
+    period = _number("implementation.period_s", impl.get("period_s"), 0.0, 10.0, "s")
+    delay = impl.get("delay_samples")
+    if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= 1000:
+        raise ValueError(f"implementation.delay_samples must be an integer from 0 to 1000, got {_show(delay)}")
+    truth = impl.get("truth_modes", model.n_modes)
+    if isinstance(truth, bool) or not isinstance(truth, int) or not model.n_modes <= truth <= jf.plant.MAX_MODES:
+        raise ValueError(
+            f"implementation.truth_modes must be an integer from {model.n_modes} to {jf.plant.MAX_MODES}, got "
+            f"{_show(truth)}"
+        )
+    sensors = None
+    s = impl.get("sensors")
+    if s is not None:
+        if not isinstance(s, dict):
+            raise ValueError(f"implementation.sensors must be a JSON object, got {_show(s)}")
+        counts = s.get("encoder_counts")
+        if isinstance(counts, bool) or not isinstance(counts, int):
+            raise ValueError(f"implementation.sensors.encoder_counts must be an integer, got {_show(counts)}")
+        tach = s.get("tachometer")
+        if not isinstance(tach, bool):
+            raise ValueError(f"implementation.sensors.tachometer must be true or false, got {_show(tach)}")
+        films = _numbers("implementation.sensors.films_m", s.get("films_m")).reshape(-1, 2)
+        sensors = jf.Sensors.create(
+            jax.random.key(0),
+            encoder_counts=counts,
+            tachometer=tach,
+            tach_std=float(_numbers("implementation.sensors.tach_std_rad_s", s.get("tach_std_rad_s"))),
+            films=films,
+            film_gain=_numbers("implementation.sensors.film_gain_V", s.get("film_gain_V")),
+            film_std=_numbers("implementation.sensors.film_std_V", s.get("film_std_V")),
+            film_z=float(_numbers("implementation.sensors.film_z_m", s.get("film_z_m"))),
+        )
+        sensors.check(model)
+    integrator = impl.get("integrator", "rk4")
+    if integrator not in jf.Sampled.INTEGRATORS:
+        raise ValueError(f"implementation.integrator must be one of {jf.Sampled.INTEGRATORS}, got {_show(integrator)}")
+    return jf.Sampled(sensors=sensors, period=period, delay=delay, integrator=integrator), truth
 
 
 def _check_rig(rig: jf.Rig, model: jf.Model) -> None:
@@ -310,7 +414,7 @@ def _agree(name: str, given: np.ndarray, ref_name: str, runs: np.ndarray) -> Non
 def _check_sections(record: dict, controller: Any, model: jf.Model, name: str) -> None:
     """Refuse ``gains`` or ``law`` (read by another implementer) that disagree with ``fields`` (run by jaxflex)."""
     gains = record.get("gains")
-    own = getattr(controller, "gains", None)
+    own = getattr(law_of(controller), "gains", None)
     if gains is not None:
         if own is None:
             raise ValueError(
@@ -382,6 +486,23 @@ class LoadedController:
     saturate: bool
     record: dict
     rig: jf.Rig | None = None
+    implementation: Any = dataclasses.field(default_factory=jf.Continuous)
+    truth_modes: int = 2
+
+    @property
+    def sampled(self) -> bool:
+        return isinstance(self.implementation, jf.Sampled)
+
+    def truth(self) -> jf.Model:
+        """The plant the file's controller is judged on: its truth model (the rig's, or the default preset's,
+        with ``truth_modes`` modes), or the nominal model."""
+        if self.truth_modes == self.model.n_modes:
+            return self.model
+        params = jf.LinkParams.paper() if self.rig is None else self.rig.params
+        n_el = int(self.model.nodal.shape[0]) // 2 - 1
+        cross = True if self.rig is None else self.rig.pzt_cross_stiffness
+        return jf.truth_model(params, self.truth_modes, max(n_el, jf.plant.min_elements(self.truth_modes)),
+                              pzt_cross_stiffness=cross)  # fmt: skip
 
 
 def read_controller(path: str | pathlib.Path) -> LoadedController:
@@ -418,7 +539,10 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
         model = jf.Model(**{n: jnp.asarray(_numbers(f"model.arrays.{n}", arrays[n]), dtype=dtype) for n in names})
         dt, t_final, u_limit, saturate = _run_settings(record, model)
         switching = record.get("switching") or "tanh"
-        template = build_structure(name, model, None, switching, dt=dt)
+        implementation, truth_modes = implementation_from(record, model)
+        if isinstance(implementation, jf.Sampled):
+            implementation.substeps(dt)
+        template = build_structure(name, model, None, switching, dt=dt, implementation=implementation)
         fields = _section(record, "fields")
         leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
         new = []
@@ -451,6 +575,8 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
             saturate=saturate,
             record=record,
             rig=rig,
+            implementation=implementation,
+            truth_modes=truth_modes,
         )
     except KeyError as exc:
         raise ValueError(f"--controller {path}: missing key {exc}") from None
@@ -460,15 +586,17 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
 
 
 def simulate_loaded(loaded: LoadedController, *, plant: jf.Model | None = None) -> jf.Trajectory:
-    """The response of a read-back controller at its own dt, horizon and limits."""
+    """The response of a read-back controller at its own dt, horizon, limits and implementation (a
+    sampled controller on its truth plant unless ``plant`` is given)."""
     limits = jnp.asarray(loaded.u_limit_V, dtype=jnp.result_type(loaded.model.A))
     return jf.simulate(
-        loaded.model if plant is None else plant,
+        (loaded.truth() if loaded.sampled else loaded.model) if plant is None else plant,
         loaded.controller,
         loaded.reference,
         t_final=loaded.t_final,
         dt=loaded.dt,
         u_limit=limits if loaded.saturate else None,
+        implementation=loaded.implementation,
     )
 
 
@@ -529,6 +657,12 @@ def _run_simulate(args: Any) -> int:
                 f"controller of {args.controller} was built for {loaded.model.n_modes} and {loaded.model.n_inputs - 1}"
             )
         on = f"the rig of {args.config}"
+        if loaded.sampled and loaded.truth_modes > plant.n_modes:
+            rig = cfg["rig"]
+            plant = dataclasses.replace(loaded, rig=rig).truth()
+            on += f" as a truth plant of {loaded.truth_modes} modes"
+    elif loaded.sampled and loaded.truth_modes > loaded.model.n_modes:
+        on = f"its truth plant of {loaded.truth_modes} modes"
     if args.t_final is not None:
         longest = _longest_horizon(loaded.dt)
         ratio = args.t_final / loaded.dt
@@ -539,9 +673,15 @@ def _run_simulate(args: Any) -> int:
                 f"dt = {loaded.dt:g} s, got {args.t_final!r}"
             )
         loaded = dataclasses.replace(loaded, t_final=float(args.t_final))
+    impl = loaded.implementation
+    loop = (
+        f"sampled every {impl.period * 1e3:g} ms with {impl.delay} sample(s) of delay"
+        if loaded.sampled
+        else "continuous (the idealised loop)"
+    )
     print(
         f"jaxflex simulate: {loaded.structure} controller from {args.controller}, {loaded.record['reference']['kind']} "
-        f"reference, horizon {loaded.t_final:g} s, dt {loaded.dt:g} s, on {on}"
+        f"reference, horizon {loaded.t_final:g} s, dt {loaded.dt:g} s, {loop}, on {on}"
     )
     _check_memory(loaded, "--t-final" if args.t_final is not None else f"the horizon of {args.controller}")
     traj = simulate_loaded(loaded, plant=plant)
@@ -551,6 +691,8 @@ def _run_simulate(args: Any) -> int:
     summary = {
         "controller": str(args.controller),
         "structure": loaded.structure,
+        "loop": loop,
+        "plant": on,
         "dt": loaded.dt,
         "t_final": loaded.t_final,
         "u_limit_V": list(loaded.u_limit_V),
@@ -570,7 +712,9 @@ def _run_simulate(args: Any) -> int:
         np.savez(fh, t=t, x=np.asarray(traj.x), y=np.asarray(traj.y), r=np.asarray(traj.r), u=np.asarray(traj.u))
     plant = loaded.model if plant is None else plant
     plot_trajectory({loaded.structure: traj}, out / "response.png", loaded.u_limit_V, float(plant.length))
-    closed = closed_loop_bode({loaded.structure: loaded.controller}, plant, out / "closed_loop_bode.png")
+    # (of the continuous law on the design model: the sampled loop's margins are jaxflex validate's)
+    bode_plant = jf.truncate(plant, loaded.model.n_modes) if plant.n_modes > loaded.model.n_modes else plant
+    closed = closed_loop_bode({loaded.structure: law_of(loaded.controller)}, bode_plant, out / "closed_loop_bode.png")
     summary["closed_loop"] = closed
     jf.io.atomic_write_json(out / "summary.json", summary)
     done = "not done" if summary["slew_time_s"] is None else f"{summary['slew_time_s']:.3f} s"

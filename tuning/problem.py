@@ -206,9 +206,8 @@ class TuningProblem:
         if self.slew == 0.0:
             raise ValueError("problem.reference must ask for a non-zero joint move (r_1 at the horizon is 0)")
         if not isinstance(self.implementation, (jf.Continuous, jf.Sampled)):
-            raise ValueError(
-                f"problem.implementation must be jf.Continuous() or jf.Sampled(...), got {type(self.implementation).__name__}"
-            )
+            got = type(self.implementation).__name__
+            raise ValueError(f"problem.implementation must be jf.Continuous() or jf.Sampled(...), got {got}")
         if self.sampled:
             self.implementation.substeps(self.dt)  # the period a multiple of dt
         if self.plant is not None:

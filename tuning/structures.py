@@ -236,7 +236,7 @@ def slew_problem(
             raise ValueError(f"implementation must be a jf.Sampled, got {type(impl).__name__}")
         problem = slew_problem(
             structure, reference, slew_deg=slew_deg, duration_s=duration_s, switching=switching, gains=gains,
-            params=params, n_elements=n_elements, model=model, **overrides,
+            params=params if model is None else None, n_elements=n_elements, model=model, **overrides,
         )  # fmt: skip
         return realtime_problem(problem, structure, impl, params=params, truth_modes=truth_modes)
     if reference == "step":

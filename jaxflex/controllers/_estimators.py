@@ -251,7 +251,9 @@ class OutputFeedback(Controller):
         law: a ``jaxflex.Controller`` on the design model's state (``CollocatedSMC``, ``LQR``, ...).
         estimator: ``Observer`` or ``HubEstimator`` (any pytree with ``init(y0)`` and
             ``update(state, u_prev, y) -> (state, x_hat)``).
-        u_limit: the inputs' saturation [V] (the estimator is told the applied input), shape (n_inputs,).
+        u_limit: the inputs' saturation [V] (the estimator is told the applied input), shape (n_inputs,),
+            or None (the default: the plant gets the commands unsaturated).
+        n_inputs: the number of plant inputs (static).
         delay: the loop's computation delay in samples (static): the command applied over the last
             period is the one computed ``delay + 1`` samples ago.
 
@@ -263,7 +265,8 @@ class OutputFeedback(Controller):
 
     law: Any
     estimator: Any
-    u_limit: jax.Array
+    u_limit: jax.Array | None = None
+    n_inputs: int = dataclasses.field(default=3, metadata=dict(static=True))
     delay: int = dataclasses.field(default=0, metadata=dict(static=True))
 
     @classmethod
@@ -271,15 +274,11 @@ class OutputFeedback(Controller):
         if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
             raise ValueError(f"delay must be an integer >= 0 [samples], got {delay!r}")
         n = n_inputs if n_inputs is not None else int(getattr(law, "n_inputs", 0) or _inputs_of(estimator))
-        lim = jnp.full(n, jnp.inf) if u_limit is None else jnp.broadcast_to(jnp.asarray(u_limit, float), (n,))
-        return cls(law, estimator, lim, int(delay))
+        lim = None if u_limit is None else jnp.broadcast_to(jnp.asarray(u_limit, float), (n,))
+        return cls(law, estimator, lim, int(n), int(delay))
 
     def replace(self, **changes: Any) -> OutputFeedback:
         return dataclasses.replace(self, **changes)
-
-    @property
-    def n_inputs(self) -> int:
-        return int(self.u_limit.shape[-1])
 
     def init(self, measurement: jax.Array) -> Any:
         past = jnp.zeros((self.delay + 1, self.n_inputs), measurement.dtype)
@@ -287,7 +286,7 @@ class OutputFeedback(Controller):
 
     def update(self, state: Any, t: jax.Array, measurement: jax.Array, reference: Any):
         est, past = state
-        applied = jnp.clip(past[0], -self.u_limit, self.u_limit)  # over [t_k-1, t_k): c_{k-1-d}
+        applied = past[0] if self.u_limit is None else jnp.clip(past[0], -self.u_limit, self.u_limit)  # c_{k-1-d}
         est, x_hat = self.estimator.update(est, applied, measurement, t, reference)
         u, aux = self.law(t, x_hat, reference)
         return (est, jnp.concatenate([past[1:], u[None].astype(past.dtype)], axis=0)), u, aux
@@ -299,8 +298,8 @@ class OutputFeedback(Controller):
         if hasattr(self.law, "validate"):
             self.law.validate(plant)
         if self.n_inputs != plant.n_inputs:
-            raise ValueError(f"OutputFeedback.u_limit has {self.n_inputs} inputs, the plant {plant.n_inputs}")
-        if is_concrete(self.u_limit):
+            raise ValueError(f"OutputFeedback.n_inputs = {self.n_inputs} must equal the plant's {plant.n_inputs}")
+        if self.u_limit is not None and is_concrete(self.u_limit):
             lim = np.asarray(self.u_limit)
             if np.any(np.isnan(lim) | (lim <= 0)):
                 raise ValueError(f"OutputFeedback.u_limit must be > 0 per input [V] (inf: none), got {fmt(lim)}")

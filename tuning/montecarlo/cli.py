@@ -270,6 +270,8 @@ def run(args: argparse.Namespace) -> int:
             eps_rate=_eps_rate_for(overrides.get("dt", loaded.dt)),
             u_limit=loaded.u_limit_V,
             saturate=bool(args.saturate) or loaded.saturate,
+            implementation=loaded.implementation,
+            plant=loaded.truth() if loaded.sampled else None,
         )
         source = str(args.controller)
         # The nominal plant the samples spread around: the file's rig (older files: the default preset).
