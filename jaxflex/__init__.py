@@ -56,6 +56,8 @@ from ._realtime import Continuous as Continuous
 from ._realtime import Sampled as Sampled
 from ._realtime import check_sampled_loop as check_sampled_loop
 from ._realtime import discretise as discretise
+from ._realtime import loop_at_input as loop_at_input
+from ._realtime import loop_margins as loop_margins
 from ._realtime import sampled_loop_matrix as sampled_loop_matrix
 from ._realtime import sampled_spectral_radius as sampled_spectral_radius
 from ._realtime import truncate as truncate
@@ -146,6 +148,8 @@ __all__ = [
     "final_error",
     "frequency_response",
     "joint_settle_time",
+    "loop_at_input",
+    "loop_margins",
     "max_modal_tip",
     "max_stable_dt",
     "peak_voltage",

@@ -182,7 +182,7 @@ def discretise(A: jax.Array, B: jax.Array, period: Any) -> tuple[jax.Array, jax.
     n, m = A.shape[-1], B.shape[-1]
     top = jnp.concatenate([A, B], axis=1)
     aug = jnp.concatenate([top, jnp.zeros((m, n + m), A.dtype)], axis=0) * period
-    E = jax.scipy.linalg.expm(aug)
+    E = jax.scipy.linalg.expm(aug, max_squarings=64)  # (16 squarings: NaN past a norm of ~1e5, a fast truth mode)
     return E[:n, :n], E[:n, n:]
 
 
@@ -248,6 +248,73 @@ def sampled_loop_matrix(plant: Model, controller: Any, implementation: Sampled, 
         last = b0 + (d - 1) * n_u
         M = M.at[last : last + n_u, :n_x].set(c_x).at[last : last + n_u, n_x : n_x + n_z].set(c_z)
     return M
+
+
+def loop_at_input(plant: Model, controller: Any, implementation: Sampled, design_modes: int | None = None,
+                  input: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """(A, B, C) of the linearised sampled loop broken at plant input ``input`` (0: the motor), one
+    sample period per step: w_k is that input's applied voltage over [t_k, t_k+1), y_k the command the
+    loop would apply there. Closing w = y gives ``sampled_loop_matrix``; the loop gain (negative
+    feedback) is L(z) = -C (z I - A)^-1 B."""
+    design_modes = plant.n_modes if design_modes is None else design_modes
+    M = np.asarray(sampled_loop_matrix(plant, controller, implementation, design_modes), dtype=float)
+    n_x, n_u, d = plant.n_states, plant.n_inputs, implementation.delay
+    dtype = jnp.result_type(plant.A)
+    _, Gamma = discretise(plant.A, plant.B, jnp.asarray(implementation.period, dtype))
+    B = np.zeros((M.shape[0], 1))
+    B[:n_x, 0] = np.asarray(Gamma, float)[:, input]
+    C = np.zeros((1, M.shape[0]))
+    if d == 0:  # the applied command is the one computed now, from the plant's and the controller's state
+        C_y = np.asarray(_measurement_matrix(plant, implementation.sensors, design_modes), float)
+        lin = controller_linearisation(controller, C_y.shape[0], 1 + design_modes, dtype)
+        Az, _, Cz, Cy = (np.asarray(a, float) for a in lin)
+        n_z = Az.shape[0]
+        C[0, :n_x] = (Cy @ C_y)[input]
+        C[0, n_x : n_x + n_z] = Cz[input]
+    else:  # the oldest command of the delay's buffer
+        C[0, M.shape[0] - d * n_u + input] = 1.0
+    return M - B @ C, B, C
+
+
+def loop_margins(plant: Model, controller: Any, implementation: Sampled, design_modes: int | None = None,
+                 input: int = 0, n_points: int = 4000) -> dict[str, float]:  # fmt: skip
+    """Classical margins of the sampled loop broken at plant input ``input`` (``loop_at_input``), from its
+    frequency response on z = exp(j w T_s), w up to the Nyquist rate pi / T_s: the gain margin [-] and its
+    frequency, the phase margin [deg] and its crossover, and the delay margin [s] (phase margin / crossover:
+    the extra delay that destabilises the loop). The smallest of each over all crossovers; inf where none."""
+    A, B, C = loop_at_input(plant, controller, implementation, design_modes, input)
+    T = implementation.period
+    w = np.geomspace(1e-2, np.pi / T, n_points)
+    # lightly damped modes make narrow peaks: a fine grid around each pole's frequency as well
+    poles = np.abs(np.angle(np.linalg.eigvals(A))) / T
+    local = [p * (1.0 + np.linspace(-0.05, 0.05, 401)) for p in poles if 1e-2 < p < np.pi / T]
+    w = np.unique(np.clip(np.concatenate([w, *local]), 1e-2, np.pi / T))
+    z = np.exp(1j * w * T)
+    eye = np.eye(A.shape[0])
+    L = np.array([-(C @ np.linalg.solve(zk * eye - A, B))[0, 0] for zk in z])
+    mag, phase = np.abs(L), np.unwrap(np.angle(L))
+    out = {"gain_margin": math.inf, "phase_crossover_rad_s": math.nan, "phase_margin_deg": math.inf,
+           "gain_crossover_rad_s": math.nan, "delay_margin_s": math.inf}  # fmt: skip
+    for i in np.nonzero(np.diff(np.sign(mag - 1.0)))[0]:  # |L| = 1
+        f = (1.0 - mag[i]) / (mag[i + 1] - mag[i])
+        wc = w[i] + f * (w[i + 1] - w[i])
+        ph = phase[i] + f * (phase[i + 1] - phase[i])
+        pm = math.degrees((ph + math.pi) % (2 * math.pi))
+        pm = pm - 360.0 if pm > 180.0 else pm
+        if pm < out["phase_margin_deg"]:
+            out.update(phase_margin_deg=pm, gain_crossover_rad_s=float(wc))
+        dm = math.radians(pm) / wc if pm > 0 else 0.0
+        out["delay_margin_s"] = min(out["delay_margin_s"], dm)
+    wrapped = (phase + math.pi) % (2 * math.pi) - math.pi  # angle in (-pi, pi]: a phase of -180 deg is +-pi
+    for i in np.nonzero(np.abs(np.diff(np.sign(np.sin(wrapped)))) > 0)[0]:
+        if np.cos(wrapped[i]) > 0:  # crossing 0 deg, not 180
+            continue
+        f = abs(np.sin(wrapped[i])) / (abs(np.sin(wrapped[i])) + abs(np.sin(wrapped[i + 1])))
+        m = mag[i] + f * (mag[i + 1] - mag[i])
+        gm = 1.0 / m
+        if gm < out["gain_margin"]:
+            out.update(gain_margin=float(gm), phase_crossover_rad_s=float(w[i] + f * (w[i + 1] - w[i])))
+    return out
 
 
 @functools.partial(jax.jit, static_argnames=("design_modes",))

@@ -153,7 +153,7 @@ class Sensors:
         if not (math.isfinite(z) and z > 0):
             raise ValueError(f"sensors.film_z must be finite and > 0 [m], got {fmt(z)}")
         films = np.asarray(self.films, dtype=float)
-        length = None if plant is None else float(np.asarray(plant.length))
+        length = None if plant is None or not is_concrete(plant.length) else float(np.asarray(plant.length))
         for i, (r_s, r_e) in enumerate(films):
             top = length if length is not None else math.inf
             if not (np.isfinite(r_s) and np.isfinite(r_e) and 0.0 <= r_s < r_e <= top):

@@ -370,10 +370,13 @@ def _run_robust(
         + f", {kwargs['iterations']} iterations, training seed {args.seed}, held-out seed {holdout_seed}"
     )
     uncertainty = uncertainty_from_args(args)
-    print(f"  plants drawn from: {_describe_uncertainty(uncertainty)}")
+    print(f"  plants drawn from: {_describe_uncertainty(uncertainty)}; {describe_loop(nominal_problem)}")
     rig = cfg["rig"]
     train = sample(jax.random.key(args.seed), args.robust, uncertainty, rig.params)
-    plants = build_plants(train.params, rig.n_elements, rig.n_modes, pzt_cross_stiffness=rig.pzt_cross_stiffness)
+    plants = build_plants(
+        train.params, rig.n_elements, rig.n_modes, pzt_cross_stiffness=rig.pzt_cross_stiffness,
+        truth_modes=nominal_problem.truth.n_modes,
+    )  # fmt: skip
     quiet = args.quiet
     t_nom = time.perf_counter()
     # The nominal job as `jaxflex tune` runs it (saturation as configured: where the commanded

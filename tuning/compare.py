@@ -247,7 +247,10 @@ def run(args: argparse.Namespace) -> int:
         problem, ctrl, ref = tuned[r["name"]]
         t_row = time.perf_counter()
         train = sample(jax.random.key(args.seed), args.robust, uncertainty, rig.params)
-        plants = build_plants(train.params, rig.n_elements, rig.n_modes, pzt_cross_stiffness=rig.pzt_cross_stiffness)
+        plants = build_plants(
+            train.params, rig.n_elements, rig.n_modes, pzt_cross_stiffness=rig.pzt_cross_stiffness,
+            truth_modes=problem.truth.n_modes,
+        )  # fmt: skip
         rp = problem.replace(saturate=True, controller=ctrl, reference=ref)
         risk = "pass" if is_paper_job(r["structure"], r["reference"]) else "cvar"  # as jaxflex tune --robust
         res = _tune_row(rp, r["structure"], r["reference"], args.robust_iterations, plants=plants, risk=risk)

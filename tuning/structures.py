@@ -78,6 +78,9 @@ REALTIME_MIN_RATE = 5.0
 #: The collocated law's rate filter [rad/s]: a first-order low-pass on the tachometer's deviation
 #: from the slew's rate (the hub's light inertia needs the roll-off in a sampled, delayed loop).
 HUB_RATE_CUTOFF = 20.0
+#: The LQR's R starts this many e-folds above Bryson's in the real-time loop (R x 55: Bryson's
+#: gains are unstable at 1 kHz with a sample of delay, spectral radius 1.56 on the truth plant).
+REALTIME_LQR_LOG_R_SHIFT = 4.0
 
 
 def realtime_sensors(key: Any = None, *, films: Any = FILMS) -> jf.Sensors:
@@ -100,15 +103,18 @@ def realtime_implementation(
 
 
 def output_feedback(structure: str, law: Any, model: jf.Model, implementation: jf.Sampled,
-                    cutoff: float = HUB_RATE_CUTOFF) -> jf.OutputFeedback:  # fmt: skip
+                    cutoff: float = HUB_RATE_CUTOFF, start: bool = True) -> jf.OutputFeedback:  # fmt: skip
     """``law`` run from the implementation's sensors: ``collocated`` on a ``jf.HubEstimator``, every
-    other structure on the design model's steady-state Kalman filter."""
+    other structure on the design model's steady-state Kalman filter (``start``: an LQR's weights
+    moved to the real loop's starting point, ``REALTIME_LQR_LOG_R_SHIFT``)."""
     sensors, period = implementation.sensors, implementation.period
     if structure == "collocated":
         rate = "tachometer" if sensors.tachometer else "difference"
         estimator = jf.HubEstimator.create(model, period, rate=rate, cutoff=cutoff)
     else:
         estimator = jf.Observer.kalman(model, sensors, period)
+    if structure == "lqr" and start:
+        law = jf.LQR.from_weights(model, law.log_q, law.log_r + REALTIME_LQR_LOG_R_SHIFT)
     return jf.OutputFeedback.build(law, estimator, delay=implementation.delay, n_inputs=model.n_inputs)
 
 

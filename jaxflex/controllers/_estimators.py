@@ -129,7 +129,7 @@ class Observer:
     x0: jax.Array
 
     @classmethod
-    def kalman(cls, model: Model, sensors: Sensors, period: float, process_std: Any = (1.0, 10.0, 10.0),
+    def kalman(cls, model: Model, sensors: Sensors, period: float, process_std: Any = (0.1, 1.0, 1.0),
                state_std: float = 1e-6) -> Observer:  # fmt: skip
         """The steady-state Kalman filter of ``model`` read by ``sensors`` at ``period`` [s].
 

@@ -127,9 +127,15 @@ def robust_cost(
 
 
 def build_plants(
-    params: jf.LinkParams, n_elements: int = 40, n_modes: int = 2, *, pzt_cross_stiffness: bool = True
+    params: jf.LinkParams,
+    n_elements: int = 40,
+    n_modes: int = 2,
+    *,
+    pzt_cross_stiffness: bool = True,
+    truth_modes: int = 0,
 ) -> jf.Model:
-    """``jaxflex.build_model`` over a batch of parameters (``vmap``, one eigenproblem each)."""
+    """``jaxflex.build_model`` over a batch of parameters (``vmap``, one eigenproblem each); with
+    ``truth_modes`` > ``n_modes``, each parameter set's truth model (``jf.truth_model``) instead."""
     if not isinstance(params, jf.LinkParams):
         raise ValueError(f"params must be a batch of jf.LinkParams (e.g. tuning.sample(...).params), got "
                          f"{type(params).__name__}")  # fmt: skip
@@ -139,7 +145,16 @@ def build_plants(
             f"params.rho of shape {np.shape(params.rho)}"
         )
     params.validate()
+    if truth_modes > n_modes:
+        n_el = max(int(n_elements), jf.plant.min_elements(int(truth_modes)))
+        return truth_builder(n_el, int(truth_modes), bool(pzt_cross_stiffness))(params)
     return plant_builder(int(n_elements), int(n_modes), bool(pzt_cross_stiffness))(params)
+
+
+@functools.lru_cache(maxsize=16)
+def truth_builder(n_elements: int, n_modes: int, cross: bool):
+    """``plant_builder`` of truth models (``jf.truth_model``)."""
+    return jax.jit(jax.vmap(lambda p: jf.truth_model(p, n_modes, n_elements, pzt_cross_stiffness=cross)))
 
 
 @functools.lru_cache(maxsize=16)
