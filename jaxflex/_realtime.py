@@ -506,7 +506,8 @@ def run_sampled(plant, controller, reference, x0, u_limit, dt, b_w, noise, imple
         n = xs.shape[0]
         t = jnp.arange(n, dtype=dtype) * (dt * every)
         r = jax.vmap(lambda ti: padded(ti)[0])(t)
-        return Trajectory(t=t, x=xs, y=xs @ plant.C.T, r=r, u=us, u_applied=jnp.clip(us, -lim, lim), aux=auxs)
+        applied = jnp.clip(us, -lim[None, :], lim[None, :])
+        return Trajectory(t=t, x=xs, y=xs @ plant.C.T, r=r, u=us, u_applied=applied, aux=auxs)
 
     # Any other recorder: its update at every step with the held command, finish with the last one.
     loop = _Loop(plant.C, padded, dt, n_steps, x0, u_limit, None)

@@ -4,9 +4,9 @@ For any ``controller.json`` (README, "The real-time loop"), each judged on the f
 its sampled loop (a file tuned in the idealised continuous loop is judged sampled at its own dt, with
 no delay and the exact state, and then as the periods and delays below say):
 
-* **period**: the slew at sample periods from 0.25 to 8 ms (the estimator re-derived for each: a
+* **period**: the slew at sample periods from 0.25 to 32 ms (the estimator re-derived for each: a
   hub filter's coefficient, a Kalman gain), and the largest period for which every shorter one passes;
-* **delay**: the same over computation delays of 0 to 4 samples;
+* **delay**: the same over computation delays of 0 to 64 samples;
 * **margins**: the classical margins of the sampled loop broken at the motor input (gain, phase,
   delay margin; ``jf.loop_margins``, on the exact discretisation);
 * **modes**: the slew on truth plants of 2 to 8 modes, one mode added at a time (the plant between
@@ -32,8 +32,8 @@ import jaxflex as jf
 
 from .export import LoadedController, read_controller
 
-PERIODS_S = (2.5e-4, 5e-4, 1e-3, 2e-3, 4e-3, 8e-3)
-DELAYS = (0, 1, 2, 3, 4)
+PERIODS_S = (2.5e-4, 5e-4, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3, 32e-3)
+DELAYS = (0, 1, 2, 4, 8, 16, 32, 64)
 MODES = (2, 3, 4, 5, 6, 7, 8)
 ENCODER_COUNTS = (1024, 4096, 16384, 65536, 0)
 NOISE_FACTORS = (0.0, 1.0, 3.0, 10.0)

@@ -1,0 +1,132 @@
+"""The real-time loop in tuning: the main job's problem, its space, controller.json, Monte Carlo on truth
+plants, the margins of the sampled loop (against python-control) and jaxflex validate."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflex as jf
+import tuning
+from tuning import validate as validate_mod
+from tuning.export import read_controller, simulate_loaded, write_controller
+from tuning.structures import REALTIME_MIN_RATE, TRUTH_MODES, slew_problem, structure_space
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return slew_problem("collocated", "quintic", realtime=True)
+
+
+def test_realtime_problem_runs_from_sensors_on_a_truth_plant(problem):
+    assert problem.sampled and problem.truth.n_modes == TRUTH_MODES and problem.model.n_modes == 2
+    ctrl = problem.controller
+    assert isinstance(ctrl, jf.OutputFeedback) and isinstance(ctrl.estimator, jf.HubEstimator)
+    assert ctrl.delay == problem.implementation.delay == 1
+    assert problem.implementation.sensors.encoder_counts == 16384
+    # the continuous law's tuned gains are unstable in this loop; the starting ones are not
+    assert jf.sampled_spectral_radius(problem.truth, ctrl, problem.implementation, design_modes=2) < 1
+    fast = ctrl.replace(law=ctrl.law.replace(gains=jf.SMCGains.create(12.1, 8.7, 8.7 / 12.1)))
+    fast = fast.replace(estimator=ctrl.estimator.replace(cutoff=jnp.asarray(jnp.inf)))
+    assert jf.sampled_spectral_radius(problem.truth, fast, problem.implementation, design_modes=2) > 1
+    with pytest.raises(ValueError, match="the sampled loop is unstable on this 4-mode plant"):
+        problem.check_loop(fast)
+
+
+def test_realtime_space_bounds_and_tune(problem):
+    space = structure_space(problem, tune_eps=True)
+    names = space.names()
+    assert "log_cutoff" in names and "log_T" in names
+    lo, hi = np.exp(np.asarray(space.lo)), np.exp(np.asarray(space.hi))
+    i = names.index("log_lam_theta")
+    assert lo[i] == pytest.approx(REALTIME_MIN_RATE)
+    # the upper bound is the sampled loop's own: the largest stable lambda = k/eps, below Nyquist
+    assert hi[i] < np.pi / problem.implementation.period
+    res = tuning.tune(problem, space=space, iterations=12, progress=False)
+    assert res.gradient == "reverse"
+    costs = [float(h["cost"]) for h in res.history]
+    assert min(costs[1:]) < costs[0]
+    assert res.summary["tuned"]["cost"] < res.summary["initial"]["cost"]
+    assert jf.sampled_spectral_radius(problem.truth, res.controller, problem.implementation, design_modes=2) < 1
+
+
+def test_controller_json_records_and_rebuilds_the_sampled_loop(problem, tmp_path):
+    path = tmp_path / "controller.json"
+    write_controller(path, problem, problem.controller, problem.reference)
+    record = json.loads(path.read_text())
+    impl = record["implementation"]
+    assert impl["kind"] == "sampled" and impl["period_s"] == 1e-3 and impl["delay_samples"] == 1
+    assert impl["truth_modes"] == TRUTH_MODES and impl["estimator"]["kind"] == "hub"
+    assert np.asarray(impl["sensors"]["C_y"]).shape == (4, problem.model.n_states)
+    loaded = read_controller(path)
+    assert loaded.sampled and loaded.truth().n_modes == TRUTH_MODES
+    ours = jf.simulate(problem.truth, problem.controller, problem.reference, t_final=problem.t_final,
+                       dt=problem.dt, implementation=problem.implementation)  # fmt: skip
+    again = simulate_loaded(loaded)
+    np.testing.assert_array_equal(np.asarray(again.x), np.asarray(ours.x))
+    bad = dict(record, implementation={**impl, "delay_samples": -1})
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match=r"implementation\.delay_samples must be an integer"):
+        read_controller(path)
+
+
+def test_monte_carlo_on_truth_plants(problem):
+    samples = tuning.sample(jax.random.key(3), 6)
+    res = tuning.monte_carlo(problem.controller, samples, problem, progress=False, batch_size=8)
+    assert res.per_sample["max_modal_tip_m"].shape == (6, TRUTH_MODES)
+    assert res.pass_rate == 1.0
+    # each sample's sensors draw their own noise: the same plant with another key differs
+    assert len({round(float(v), 12) for v in res.per_sample["final_error_m"][:, 0]}) > 1
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_loop_margins_agree_with_python_control(problem, delay):
+    control = pytest.importorskip("control")
+    impl = problem.implementation.replace(delay=delay)
+    ctrl = problem.controller.replace(delay=delay)
+    A, B, C = jf.loop_at_input(problem.truth, ctrl, impl, design_modes=2)
+    sys = control.ss(A, B, -C, np.zeros((1, 1)), impl.period)
+    ours = jf.loop_margins(problem.truth, ctrl, impl, design_modes=2)
+    _, pm, _, _, wgc, _ = control.stability_margins(sys, method="frd")
+    gm = control.stability_margins(sys, method="poly")[0]
+    assert ours["phase_margin_deg"] == pytest.approx(pm, rel=1e-3)
+    assert ours["delay_margin_s"] == pytest.approx(np.radians(pm) / wgc, rel=1e-3)
+    assert ours["gain_margin"] == pytest.approx(gm, rel=1e-3)
+    # closing the broken loop gives the sampled loop's own matrix
+    M = np.asarray(jf.sampled_loop_matrix(problem.truth, ctrl, impl, design_modes=2))
+    np.testing.assert_allclose(A + B @ C, M, rtol=0, atol=1e-12 * np.max(np.abs(M)))
+
+
+def test_validate_report_on_a_small_grid(problem, tmp_path, monkeypatch):
+    monkeypatch.setattr(validate_mod, "PERIODS_S", (1e-3, 4e-3))
+    monkeypatch.setattr(validate_mod, "DELAYS", (0, 1))
+    monkeypatch.setattr(validate_mod, "MODES", (2, 8))
+    monkeypatch.setattr(validate_mod, "ENCODER_COUNTS", (64,))
+    monkeypatch.setattr(validate_mod, "NOISE_FACTORS", (1.0,))
+    path = tmp_path / "controller.json"
+    write_controller(path, problem, problem.controller, problem.reference)
+    report = validate_mod.validate(read_controller(path), progress=False)
+    for table in ("period", "delay", "modes", "encoder", "noise"):
+        for r in report[table]["rows"]:
+            assert r["stable"] == (r["spectral_radius"] < 1)
+            assert r["passed"] <= r["stable"] and (r["slew_time_s"] is None) >= (not r["stable"])
+    assert report["period"]["rows"][0]["passed"] and report["period"]["largest_passing_s"] >= 1e-3
+    assert report["modes"]["rows"][1]["truth_modes"] == 8 and report["modes"]["rows"][1]["stable"]
+    m = report["margins"]
+    assert m["gain_margin"] > 1 and 0 < m["phase_margin_deg"] < 90 and m["delay_margin_s"] > 1e-3
+    text = validate_mod.format_report(report)
+    assert "largest period that passes" in text and "delay margin" in text
+    validate_mod.plot_report(report, tmp_path / "validate.png")
+    assert (tmp_path / "validate.png").stat().st_size > 1000
+    # the continuous law's gains, (all but) unfiltered: unstable at every period, so no period passes
+    ctrl = problem.controller
+    fast = ctrl.replace(law=ctrl.law.replace(gains=jf.SMCGains.create(12.1, 8.7, 8.7 / 12.1)))
+    fast = fast.replace(estimator=ctrl.estimator.replace(cutoff=jnp.asarray(1e6)))
+    write_controller(path, problem, fast, problem.reference)
+    report = validate_mod.validate(read_controller(path), progress=False)
+    assert not any(r["stable"] for r in report["period"]["rows"])
+    assert report["period"]["largest_passing_s"] is None and report["delay"]["largest_passing_samples"] is None
