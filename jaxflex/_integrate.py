@@ -715,6 +715,13 @@ def _prepare_sampled(plant, controller, reference, dt, x0, u_limit, disturbance,
             f"{type(controller).__name__} reads sensors: give them, implementation=jaxflex.Sampled(..., sensors=...)"
         )
     n_sub = implementation.substeps(dt)
+    own_delay = getattr(controller, "delay", None)
+    if isinstance(own_delay, int) and own_delay != implementation.delay:
+        raise ValueError(
+            f"{type(controller).__name__}.delay = {own_delay} sample(s) but the loop's Sampled.delay = "
+            f"{implementation.delay}: its estimator would be told the wrong applied input; build it with "
+            f"delay={implementation.delay}"
+        )
     design = truncate(plant, design_modes) if is_concrete(plant) else None
     if design is not None and hasattr(controller, "validate") and is_concrete(controller):
         controller.validate(design)

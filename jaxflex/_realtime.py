@@ -51,6 +51,7 @@ from .references import Reference, Setpoint
 INTEGRATORS = ("rk4", "exact")
 
 
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Continuous:
     """The controller evaluated at every RK4 stage on the exact state (the default)."""
@@ -65,6 +66,8 @@ class Sampled:
     """A real-time target's implementation: sampled every ``period`` [s], the command applied
     ``delay`` samples after its measurement and held (zero-order hold) until the next.
 
+    ``jf.Sampled(period, delay, sensors)``.
+
     Attributes:
         period: sample period T_s [s], a multiple of ``simulate``'s dt (static).
         delay: computation delay d in samples, 0, 1, 2, ... (static).
@@ -76,9 +79,9 @@ class Sampled:
 
     INTEGRATORS: ClassVar[tuple[str, ...]] = INTEGRATORS
 
-    sensors: Sensors | None = None
     period: float = dataclasses.field(default=1e-3, metadata=dict(static=True))
     delay: int = dataclasses.field(default=0, metadata=dict(static=True))
+    sensors: Sensors | None = None
     integrator: str = dataclasses.field(default="rk4", metadata=dict(static=True))
 
     def __post_init__(self) -> None:
@@ -124,8 +127,11 @@ def check_implementation(implementation: Any) -> None:
 
 
 def design_outputs(reference: Reference) -> int:
-    """The number of outputs the reference (and so the controller's design model) has."""
-    r = jax.eval_shape(reference, jnp.zeros(()))[0]
+    """The number of outputs the reference (a ``Reference`` or a set-point array; and so the controller's
+    design model) has."""
+    from .references import as_reference
+
+    r = jax.eval_shape(as_reference(reference), jnp.zeros(()))[0]
     return int(r.shape[-1]) if r.shape else 1
 
 
@@ -364,7 +370,8 @@ def check_rk4_between_samples(plant: Model, dt: float) -> None:
         raise ValueError(
             f"dt = {dt:g} s is beyond RK4's stability limit on the plant between samples: its fastest mode is "
             f"{fastest:.4g} rad/s, and dt times that must stay below {RK4_STABILITY_LIMIT}. Use dt <= "
-            f"{advised_dt(RK4_STABILITY_LIMIT / fastest):g} s, or Sampled(..., integrator='exact')"
+            f"{advised_dt(RK4_STABILITY_LIMIT / fastest):g} s, or Sampled(..., integrator='exact') (a config's [realtime] "
+            "integrator = 'exact')"
         )
 
 

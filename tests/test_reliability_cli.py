@@ -18,7 +18,7 @@ import jaxflex as jf
 from jaxflex.cli import main
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-TINY = "[problem]\nt_final = 0.05\ndt = 1e-3\n[tuner]\niterations = 1\n"
+TINY = "[problem]\nt_final = 0.05\ndt = 5e-4\n[tuner]\niterations = 1\n"
 
 
 def _env(**extra) -> dict:
@@ -81,7 +81,7 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
     cfg = tmp_path / "long.toml"
     # Iterations enough that the run is still going whenever the signal lands (the 50 of a faster
     # build finished before a signal at 5 s).
-    cfg.write_text("[problem]\nt_final = 10.0\ndt = 1e-3\n[tuner]\niterations = 100000\n")
+    cfg.write_text("[problem]\nt_final = 10.0\ndt = 5e-4\n[tuner]\niterations = 100000\n")
     delays = (10.0, 14.0)  # after the header line: in the first step's compilation or the steps after it
     procs = []
     for i, _ in enumerate(delays):
@@ -123,7 +123,7 @@ def test_sweep_refuses_a_tune_of_another_horizon(capsys, tmp_path, tiny):
         ({"structure": "collocated", "reference": "quintic"}, "tuned the collocated controller on a quintic"),
         ({"tuned": {}}, "summary.json holds no tuned SMC gains"),
     ):
-        job = {"t_final": 0.05, "dt": 1e-3, "structure": "decoupled", "reference": "step", "tuned": {"gains": gains}}
+        job = {"t_final": 0.05, "dt": 5e-4, "structure": "decoupled", "reference": "step", "tuned": {"gains": gains}}
         (tuned / "summary.json").write_text(json.dumps({**job, **summary}))
         argv = ["sweep", "--config", tiny, "--out", tmp_path / "out", "--tuned", tuned, *SWEEP_GRID]
         rc, out, err = _run(capsys, argv)
@@ -473,7 +473,7 @@ def test_every_config_value_is_used_or_refused_by_name(capsys, tmp_path_factory,
     command, key, value = case
     tmp = tmp_path_factory.mktemp("cfg")
     table, name = key.split(".")
-    lines = {"problem": ["t_final = 0.05", "dt = 1e-3"], "tuner": ["iterations = 1"]}
+    lines = {"problem": ["t_final = 0.05", "dt = 5e-4"], "tuner": ["iterations = 1"]}
     lines.setdefault(table, [])
     lines[table] = [ln for ln in lines[table] if not ln.startswith(f"{name} ")] + [f"{name} = {value}"]
     cfg = tmp / "cfg.toml"

@@ -606,7 +606,8 @@ def test_cli_tune_writes_summary_and_resumes(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"initial", "tuned", "dt", "t_final", "switching", "u_limit_V", "iterations", "wall_time_s",
                             "structure", "reference", "paper_job", "reference_tuned", "timing_s",
-                            "at_bounds"}  # fmt: skip
+                            "at_bounds", "loop"}  # fmt: skip
+    assert summary["loop"].startswith("loop: continuous")  # the paper's job: the idealised loop
     # Where the wall time went: three steps (no rejection), parts that add up to no more than the whole.
     timing = summary["timing_s"]
     assert set(timing) == {"setup", "first_step", "steps", "n_steps", "summaries", "outputs"}

@@ -151,8 +151,8 @@ class TuningProblem:
 
     @property
     def switching(self) -> str | None:
-        """The controller's switching function, if it has one."""
-        return getattr(self.controller, "switching", None)
+        """The controller's switching function (its law's, in output feedback), if it has one."""
+        return getattr(getattr(self.controller, "law", self.controller), "switching", None)
 
     @property
     def slew(self) -> float:

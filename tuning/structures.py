@@ -303,6 +303,12 @@ def realtime_problem(
                 "built from (slew_problem(..., params=...))"
             )
     law = problem.controller
+    if isinstance(law, (jf.CollocatedSMC, jf.PartialSMC)):
+        # the joint starts at least at the real loop's floor (its continuous start is RK4's, by dt)
+        g = law.gains
+        lam = jnp.asarray(g.lam).at[0].max(REALTIME_MIN_RATE)
+        rate = jnp.maximum(jnp.asarray(g.k)[0] / jnp.asarray(g.eps)[0], REALTIME_MIN_RATE)
+        law = law.replace(gains=dataclasses.replace(g, lam=lam, eps=jnp.asarray(g.eps).at[0].set(g.k[0] / rate)))
     controller = output_feedback(structure, law, model, implementation) if implementation.sensors else law
     problem = problem.replace(controller=controller, implementation=implementation, plant=truth)
     problem.validate()

@@ -96,7 +96,9 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any) -> jax.Array:
 
     Pure JAX (doubling, then one Newton step), under ``jit``/``vmap``; differentiable in A, B, Q
     and R by implicit differentiation (a Stein equation). Matches
-    ``scipy.linalg.solve_discrete_are`` (tests: 1e-9 relative on the Kalman gain)."""
+    ``scipy.linalg.solve_discrete_are`` to 1e-9 relative on well-conditioned problems; on the design
+    model read by films (P's condition number ~5e9) it is the closer of the two to a 40-digit solution
+    (6e-10 against scipy's 3.7e-8, relative, on the Kalman gain)."""
     dtype = jnp.result_type(A, B, Q, R, 1.0)
     return _dare(*(jnp.asarray(v, dtype) for v in (A, B, Q, R)))
 
@@ -159,7 +161,7 @@ class Observer:
         obs = cls(Phi, Gamma, C_y, L, jnp.zeros(model.n_states, dtype))
         if is_concrete(obs):
             rho = obs.error_radius()
-            if not rho < 1:
+            if not rho < 1.0 - 1e-9:  # (a zero gain leaves the rigid mode at 1 up to round-off)
                 raise ValueError(f"the Luenberger gain makes the estimation error unstable: spectral radius {rho:.6g} "
                                  "of (I - L C_y) Phi, which must be < 1")  # fmt: skip
         return obs
