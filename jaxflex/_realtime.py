@@ -370,8 +370,8 @@ def check_rk4_between_samples(plant: Model, dt: float) -> None:
         raise ValueError(
             f"dt = {dt:g} s is beyond RK4's stability limit on the plant between samples: its fastest mode is "
             f"{fastest:.4g} rad/s, and dt times that must stay below {RK4_STABILITY_LIMIT}. Use dt <= "
-            f"{advised_dt(RK4_STABILITY_LIMIT / fastest):g} s, or Sampled(..., integrator='exact') (a config's [realtime] "
-            "integrator = 'exact')"
+            f"{advised_dt(RK4_STABILITY_LIMIT / fastest):g} s, or Sampled(..., integrator='exact') (a config's "
+            "[realtime] integrator = 'exact')"
         )
 
 
