@@ -91,9 +91,11 @@ from .controllers._smc import sliding_surface as sliding_surface
 from .controllers._smc import switch as switch
 from .plant import LinkParams as LinkParams
 from .plant import Model as Model
+from .plant import MotorElectrics as MotorElectrics
 from .plant import Rig as Rig
 from .plant import build_model as build_model
 from .plant import truth_model as truth_model
+from .plant import with_motor as with_motor
 from .references import QuinticSlew as QuinticSlew
 from .references import Reference as Reference
 from .references import Setpoint as Setpoint
@@ -117,6 +119,7 @@ __all__ = [
     "LinkParams",
     "Metrics",
     "Model",
+    "MotorElectrics",
     "Observer",
     "OutputFeedback",
     "PartialSMC",
@@ -175,4 +178,5 @@ __all__ = [
     "trajectory_metrics",
     "truncate",
     "truth_model",
+    "with_motor",
 ]

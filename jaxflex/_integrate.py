@@ -730,13 +730,14 @@ def _prepare_sampled(plant, controller, reference, dt, x0, u_limit, disturbance,
     check_shape("x0", x0, (n_x,))
     u_limit_arr = _as_limit(u_limit, plant.n_inputs, dtype)
     b_w = None
+    n_q = 1 + plant.n_modes
     if disturbance is not None:
         check_numeric("disturbance", disturbance)
         w = jnp.asarray(disturbance, dtype=dtype)
-        check_shape("disturbance", w, (n_x // 2,))
+        check_shape("disturbance", w, (n_q,))
         if is_concrete(w) and not np.all(np.isfinite(np.asarray(w))):
             raise ValueError(f"disturbance must be finite [N m on theta, N on each a_i], got {fmt(w)}")
-        b_w = jnp.concatenate([jnp.zeros(n_x // 2, dtype), jnp.linalg.solve(plant.M, w)])
+        b_w = jnp.concatenate([jnp.zeros(n_q, dtype), jnp.linalg.solve(plant.M, w), jnp.zeros(n_x - 2 * n_q, dtype)])
     if noise is not None:
         check_shape("noise.std", noise.std, (2 * n_c,))
         _check_std(noise.std)
@@ -954,6 +955,11 @@ def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise, 
         raise TypeError(f"plant must be a jaxflex.Model (build_model), got {type(plant).__name__}")
     if not callable(controller):
         raise TypeError(f"controller must be a jaxflex.Controller, got {type(controller).__name__}")
+    if int(plant.A.shape[-1]) != 2 * (1 + plant.n_modes):
+        raise ValueError(
+            "plant has motor electrics (jaxflex.with_motor): a truth plant for the sampled loop, where the controller "
+            "reads only its sensors; run it with implementation=jaxflex.Sampled(period, delay, sensors)"
+        )
 
     n_out, n_in, n_x = plant.n_outputs, plant.n_inputs, plant.n_states
     dtype = jnp.result_type(plant.A)

@@ -144,8 +144,9 @@ def design_indices(plant_modes: int, design_modes: int) -> np.ndarray:
 
 def truncate(plant: Model, n_modes: int) -> Model:
     """The plant restricted to its first ``n_modes`` modes (the modal model of the same mesh with fewer
-    modes kept: equal to ``build_model(params, n_modes=n_modes)`` of the same elements)."""
-    if n_modes == plant.n_modes:
+    modes kept: equal to ``build_model(params, n_modes=n_modes)`` of the same elements), without motor
+    electrics (``jf.with_motor``): the design model's view of a truth plant."""
+    if n_modes == plant.n_modes and int(plant.A.shape[-1]) == 2 * (1 + n_modes):
         return plant
     if not 1 <= n_modes <= plant.n_modes:
         raise ValueError(f"n_modes must lie in [1, {plant.n_modes}] to truncate this plant, got {n_modes}")

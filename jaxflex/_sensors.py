@@ -171,14 +171,14 @@ class Sensors:
 
     def matrix(self, plant: Model) -> jax.Array:
         """C_y: the measurement without noise or quantisation, y = C_y x, shape (n_measurements, n_states)."""
-        n_x, n_q = plant.n_states, plant.n_states // 2
+        n_x, n_q = plant.n_states, 1 + plant.n_modes  # (n_x: with a motor's current, one more)
         dtype = jnp.result_type(plant.A)
         rows = [jnp.zeros((1, n_x), dtype).at[0, 0].set(1.0)]
         if self.tachometer:
             rows.append(jnp.zeros((1, n_x), dtype).at[0, n_q].set(1.0))
         if self.n_films:
-            rows.append(jnp.concatenate([jnp.zeros((self.n_films, 1), dtype), self.film_matrix(plant),
-                                         jnp.zeros((self.n_films, n_q), dtype)], axis=1))  # fmt: skip
+            zeros = jnp.zeros((self.n_films, n_x - 1 - plant.n_modes), dtype)
+            rows.append(jnp.concatenate([jnp.zeros((self.n_films, 1), dtype), self.film_matrix(plant), zeros], axis=1))
         return jnp.concatenate(rows, axis=0)
 
     def noise_std(self, dtype: Any = float) -> jax.Array:

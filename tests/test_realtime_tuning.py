@@ -130,3 +130,63 @@ def test_validate_report_on_a_small_grid(problem, tmp_path, monkeypatch):
     report = validate_mod.validate(read_controller(path), progress=False)
     assert not any(r["stable"] for r in report["period"]["rows"])
     assert report["period"]["largest_passing_s"] is None and report["delay"]["largest_passing_samples"] is None
+
+
+def test_motor_electrics_reduce_to_the_current_driven_motor_and_round_trip(problem, tmp_path):
+    truth, impl = problem.truth, problem.implementation.replace(integrator="exact")
+    fast = jf.MotorElectrics.create(R=2.0, L=1e-7, k_t=2.0, k_b=0.0)  # torque per volt k_t / R = k_m, pole 2e7 1/s
+    plant = jf.with_motor(truth, fast)
+    assert plant.n_states == truth.n_states + 1 and jf.plant.has_motor(plant)
+    motor = jf.plant.motor_of(plant)
+    for f, v in (("R", 2.0), ("L", 1e-7), ("k_t", 2.0), ("k_b", 0.0)):
+        assert float(getattr(motor, f)) == pytest.approx(v, rel=1e-9, abs=1e-12)
+    assert jf.plant.motor_of(truth) is None and not jf.plant.has_motor(jf.truncate(plant, 2))
+    # (the exact angle: a count of the encoder flipped by round-off would part the two runs)
+    unquantised = impl.replace(sensors=impl.sensors.replace(encoder_counts=0))
+    run = dict(t_final=0.3, dt=problem.dt, implementation=unquantised)
+    a = jf.simulate(truth, problem.controller, problem.reference, **run)
+    b = jf.simulate(plant, problem.controller, problem.reference, **run)
+    scale = np.max(np.abs(np.asarray(a.x)), axis=0)
+    # the electrical lag L / R = 5e-8 s: a relative error of order omega tau at the fastest mode
+    lag = float(np.max(np.asarray(truth.omega))) * 1e-7 / 2.0
+    assert np.max(np.abs(np.asarray(b.x)[:, :-1] - np.asarray(a.x)) / scale) < 5 * lag
+    # the current settles at u_m / R: its state is i, in amperes
+    np.testing.assert_allclose(np.asarray(b.x)[-1, -1], np.asarray(b.u)[-2, 0] / 2.0, rtol=1e-3, atol=1e-6)
+    # back-EMF brakes the hub: the same law slews later on it
+    slow = jf.with_motor(truth, jf.MotorElectrics.create(R=1.0, L=1e-3, k_t=1.0, k_b=0.5))
+    m_emf = jf.simulate(slow, problem.controller, problem.reference, t_final=problem.t_final, dt=problem.dt,
+                        implementation=impl, record=jf.RunningMetrics())  # fmt: skip
+    m_ref = jf.simulate(truth, problem.controller, problem.reference, t_final=problem.t_final, dt=problem.dt,
+                        implementation=impl, record=jf.RunningMetrics())  # fmt: skip
+    assert float(m_emf.slew_time_s) > float(m_ref.slew_time_s)
+    with pytest.raises(ValueError, match="motor electrics"):
+        jf.simulate(plant, problem.controller.law, problem.reference, t_final=0.01, dt=problem.dt)
+    # controller.json carries the motor; Monte Carlo's plants are built with it
+    p = problem.replace(plant=slow, implementation=impl)
+    path = tmp_path / "controller.json"
+    write_controller(path, p, p.controller, p.reference)
+    loaded = read_controller(path)
+    assert float(loaded.motor.k_b) == pytest.approx(0.5) and loaded.truth().n_states == slow.n_states
+    res = tuning.monte_carlo(p.controller, tuning.sample(jax.random.key(0), 2), p, progress=False, batch_size=4)
+    # (the nominal plant of a Monte Carlo draws its own sensor noise: the same slew to a few samples)
+    assert res.summary["nominal"]["slew_time_s"] == pytest.approx(float(m_emf.slew_time_s), abs=0.02)
+    assert res.summary["nominal"]["slew_time_s"] > float(m_ref.slew_time_s) + 0.1
+
+
+def test_the_tuned_result_holds_with_quantisation_on(problem):
+    # the gradient sees the unquantised angle; the loop it tunes quantises: the two agree to a sample
+    impl = problem.implementation
+    exact = impl.replace(sensors=impl.sensors.replace(encoder_counts=0))
+    coarse = impl.replace(sensors=impl.sensors.replace(encoder_counts=4096))
+    runs = {}
+    for name, im in (("16384", impl), ("exact", exact), ("4096", coarse)):
+        runs[name] = jf.simulate(problem.truth, problem.controller, problem.reference, t_final=problem.t_final,
+                                 dt=problem.dt, implementation=im, record=jf.RunningMetrics())  # fmt: skip
+    slews = {k: float(v.slew_time_s) for k, v in runs.items()}
+    assert np.isfinite(slews["16384"]) and abs(slews["16384"] - slews["exact"]) <= 1e-3
+    assert abs(slews["4096"] - slews["exact"]) <= 2e-3
+    g = jax.grad(lambda lam: tuning.evaluate(problem, problem.controller.replace(
+        law=problem.controller.law.replace(gains=problem.controller.law.gains.__class__(
+            lam, problem.controller.law.gains.k, problem.controller.law.gains.eps)))).cost)(
+        problem.controller.law.gains.lam)  # fmt: skip
+    assert np.all(np.isfinite(np.asarray(g))) and float(np.abs(g[0])) > 0

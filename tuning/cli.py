@@ -201,6 +201,12 @@ def describe_loop(problem) -> str:
     if est is not None:
         parts.append(f"{type(est).__name__}")
     parts.append(f"truth plant of {problem.truth.n_modes} modes (design model {problem.model.n_modes})")
+    motor = jf.plant.motor_of(problem.truth)
+    if motor is not None:
+        parts.append(
+            f"motor electrics R {float(motor.R):g} ohm, L {float(motor.L):g} H, k_t {float(motor.k_t):g} N m/A, "
+            f"k_b {float(motor.k_b):g} V s/rad"
+        )
     return "loop: " + "; ".join(parts)
 
 

@@ -122,7 +122,7 @@ def _list(item: Callable[[str, Any], Any], n: int, *, scalar_ok: bool = False):
 
 _POS = _num(0.0, 1e6, lo_open=True)
 #: The sections of a config besides ``[plant]`` (``jaxflex.Rig``, validated by ``Rig.from_table``).
-SECTIONS = ("plant", "problem", "limits", "cost", "tuner", "initial", "realtime", "sensors")
+SECTIONS = ("plant", "problem", "limits", "cost", "tuner", "initial", "realtime", "sensors", "motor")
 IMPLEMENTATIONS = ("sampled", "continuous")
 
 
@@ -207,6 +207,12 @@ def schema(n_modes: int = N_MODES, n_patches: int | None = None) -> dict[str, di
             "film_gain": (_num(-1e12, 1e12), FILM_GAIN),
             "film_std": (_num(0.0, 1e6), FILM_STD),
             "film_z": (_num(0.0, 10.0, lo_open=True), jf.plant.LinkParams.paper().t_b.item() / 2),
+        },
+        "motor": {  # the truth plant's motor electrics (absent: current-driven, torque = k_m u)
+            "R_ohm": (_num(0.0, 1e6, lo_open=True), 1.0),
+            "L_H": (_num(0.0, 1e3, lo_open=True), 1e-3),
+            "k_t": (_num(0.0, 1e6, lo_open=True), 1.0),
+            "k_b": (_num(0.0, 1e6), 0.0),
         },
         "initial": {
             "lam": (_list(_POS, n_ch), np.asarray(paper.lam, float).tolist()),
@@ -319,6 +325,13 @@ def problem_from_config(cfg: dict, structure: str | None = None, reference: str 
             "config: problem.duration_s is the duration of a slew reference; a step (set-point) has none: "
             f"remove it, or choose problem.reference from {[r for r in REFERENCES if r != 'step']}"
         )
+    realtime_keys = sorted(k for k in cfg.get("given", ()) if k.split(".")[0] in ("realtime", "sensors", "motor"))
+    sampled = cfg["realtime"]["implementation"] == "sampled"
+    if realtime_keys and (is_paper_job(structure, reference) or not sampled):
+        why = "the paper's job runs in the continuous loop" if sampled else "realtime.implementation is 'continuous'"
+        given = [k for k in realtime_keys if k != "realtime.implementation"]
+        if given:
+            raise ValueError(f"config: {', '.join(given)} set the real-time loop, which this job does not run ({why})")
     if not is_paper_job(structure, reference):
         return _slew_problem_from_config(cfg, structure, reference)
     _check_start_in_bounds(cfg)
@@ -417,6 +430,7 @@ def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> Tuni
         spec=jf.Spec(settle_tol=c["settle_tol"]),
         implementation=config_implementation(cfg) if sampled else None,
         truth_modes=rt["truth_modes"],
+        motor=config_motor(cfg),
         **overrides,
     )
 
@@ -443,6 +457,14 @@ def config_sensors(cfg: dict) -> jf.Sensors:
         film_std=s["film_std"],
         film_z=s["film_z"],
     )
+
+
+def config_motor(cfg: dict) -> jf.MotorElectrics | None:
+    """The ``[motor]`` of a validated config (None when the table is absent: the current-driven motor)."""
+    if not any(k.startswith("motor.") for k in cfg.get("given", ())):
+        return None
+    m = cfg["motor"]
+    return jf.MotorElectrics.create(R=m["R_ohm"], L=m["L_H"], k_t=m["k_t"], k_b=m["k_b"])
 
 
 def config_implementation(cfg: dict) -> jf.Sampled:

@@ -201,6 +201,14 @@ def implementation_record(problem: Any, controller: Any) -> dict[str, Any]:
         "integrator": impl.integrator,
         "truth_modes": int(problem.truth.n_modes),
     }
+    motor = jf.plant.motor_of(problem.truth)
+    if motor is not None:
+        out["motor"] = {
+            "R_ohm": float(motor.R),
+            "L_H": float(motor.L),
+            "k_t": float(motor.k_t),
+            "k_b": float(motor.k_b),
+        }
     s = impl.sensors
     if s is not None:
         out["sensors"] = {
@@ -269,10 +277,19 @@ def implementation_from(record: dict, model: jf.Model) -> tuple[Any, int]:
             film_z=float(_numbers("implementation.sensors.film_z_m", s.get("film_z_m"))),
         )
         sensors.check(model)
+    motor = impl.get("motor")
+    if motor is not None:
+        if not isinstance(motor, dict) or set(motor) != {"R_ohm", "L_H", "k_t", "k_b"}:
+            raise ValueError(f"implementation.motor must hold R_ohm, L_H, k_t and k_b, got {_show(motor)}")
+        vals = {
+            k: _number(f"implementation.motor.{k}", motor[k], -1.0 if k == "k_b" else 0.0, 1e6, "")
+            for k in ("R_ohm", "L_H", "k_t", "k_b")
+        }
+        motor = jf.MotorElectrics.create(R=vals["R_ohm"], L=vals["L_H"], k_t=vals["k_t"], k_b=vals["k_b"])
     integrator = impl.get("integrator", "rk4")
     if integrator not in jf.Sampled.INTEGRATORS:
         raise ValueError(f"implementation.integrator must be one of {jf.Sampled.INTEGRATORS}, got {_show(integrator)}")
-    return jf.Sampled(sensors=sensors, period=period, delay=delay, integrator=integrator), truth
+    return jf.Sampled(sensors=sensors, period=period, delay=delay, integrator=integrator), (truth, motor)
 
 
 def _check_rig(rig: jf.Rig, model: jf.Model) -> None:
@@ -488,6 +505,7 @@ class LoadedController:
     rig: jf.Rig | None = None
     implementation: Any = dataclasses.field(default_factory=jf.Continuous)
     truth_modes: int = 2
+    motor: Any = None
 
     @property
     def sampled(self) -> bool:
@@ -496,13 +514,17 @@ class LoadedController:
     def truth(self) -> jf.Model:
         """The plant the file's controller is judged on: its truth model (the rig's, or the default preset's,
         with ``truth_modes`` modes), or the nominal model."""
-        if self.truth_modes == self.model.n_modes:
+        return self.truth_with(self.truth_modes)
+
+    def truth_with(self, n_modes: int) -> jf.Model:
+        """The file's truth plant with ``n_modes`` modes (its motor electrics, if any, included)."""
+        if n_modes == self.model.n_modes and self.motor is None:
             return self.model
         params = jf.LinkParams.paper() if self.rig is None else self.rig.params
         n_el = int(self.model.nodal.shape[0]) // 2 - 1
         cross = True if self.rig is None else self.rig.pzt_cross_stiffness
-        return jf.truth_model(params, self.truth_modes, max(n_el, jf.plant.min_elements(self.truth_modes)),
-                              pzt_cross_stiffness=cross)  # fmt: skip
+        plant = jf.truth_model(params, n_modes, max(n_el, jf.plant.min_elements(n_modes)), pzt_cross_stiffness=cross)
+        return plant if self.motor is None else jf.with_motor(plant, self.motor)
 
 
 def read_controller(path: str | pathlib.Path) -> LoadedController:
@@ -539,7 +561,8 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
         model = jf.Model(**{n: jnp.asarray(_numbers(f"model.arrays.{n}", arrays[n]), dtype=dtype) for n in names})
         dt, t_final, u_limit, saturate = _run_settings(record, model)
         switching = record.get("switching") or "tanh"
-        implementation, truth_modes = implementation_from(record, model)
+        implementation, truth_spec = implementation_from(record, model)
+        truth_modes, motor = truth_spec if isinstance(truth_spec, tuple) else (truth_spec, None)
         if isinstance(implementation, jf.Sampled):
             implementation.substeps(dt)
         template = build_structure(name, model, None, switching, dt=dt, implementation=implementation)
@@ -577,6 +600,7 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
             rig=rig,
             implementation=implementation,
             truth_modes=truth_modes,
+            motor=motor,
         )
     except KeyError as exc:
         raise ValueError(f"--controller {path}: missing key {exc}") from None

@@ -220,6 +220,7 @@ def slew_problem(
     realtime: bool = False,
     truth_modes: int = TRUTH_MODES,
     implementation: jf.Sampled | None = None,
+    motor: jf.MotorElectrics | None = None,
     **overrides: Any,
 ) -> TuningProblem:
     """The tuning job of ``structure`` tracking a ``reference`` slew of ``slew_deg``.
@@ -244,7 +245,7 @@ def slew_problem(
             structure, reference, slew_deg=slew_deg, duration_s=duration_s, switching=switching, gains=gains,
             params=params if model is None else None, n_elements=n_elements, model=model, **overrides,
         )  # fmt: skip
-        return realtime_problem(problem, structure, impl, params=params, truth_modes=truth_modes)
+        return realtime_problem(problem, structure, impl, params=params, truth_modes=truth_modes, motor=motor)
     if reference == "step":
         controller = structure if structure in ("decoupled", "joint") else None
         problem = default_problem(
@@ -285,10 +286,12 @@ def realtime_problem(
     *,
     params: jf.LinkParams | None = None,
     truth_modes: int = TRUTH_MODES,
+    motor: jf.MotorElectrics | None = None,
 ) -> TuningProblem:
     """``problem`` (a structure's job) moved into the real-time loop: its law run from the sensors
     (``output_feedback``), sampled as ``implementation`` says, judged on a truth plant of
-    ``truth_modes`` modes built from ``params`` (default the paper's; checked against the model)."""
+    ``truth_modes`` modes built from ``params`` (default the paper's; checked against the model),
+    driven through ``motor``'s electrics if given (``jf.with_motor``; default: current-driven)."""
     model = problem.model
     params = jf.LinkParams.paper() if params is None else params
     n_elements = int(model.nodal.shape[0]) // 2 - 1
@@ -310,6 +313,8 @@ def realtime_problem(
         rate = jnp.maximum(jnp.asarray(g.k)[0] / jnp.asarray(g.eps)[0], REALTIME_MIN_RATE)
         law = law.replace(gains=dataclasses.replace(g, lam=lam, eps=jnp.asarray(g.eps).at[0].set(g.k[0] / rate)))
     controller = output_feedback(structure, law, model, implementation) if implementation.sensors else law
+    if motor is not None:
+        truth = jf.with_motor(truth, motor)
     problem = problem.replace(controller=controller, implementation=implementation, plant=truth)
     problem.validate()
     return problem

@@ -130,11 +130,8 @@ def validate(loaded: LoadedController, *, progress: bool = True) -> dict[str, An
     ctrl, impl = _retarget(loaded, period, delay)
     out["margins"] = {k: _finite(v) for k, v in jf.loop_margins(truth, ctrl, impl, loaded.model.n_modes).items()}
     rows = []
-    params = jf.LinkParams.paper() if loaded.rig is None else loaded.rig.params
-    cross = True if loaded.rig is None else loaded.rig.pzt_cross_stiffness
-    n_el = int(loaded.model.nodal.shape[0]) // 2 - 1
     for n in MODES:
-        plant = jf.truth_model(params, n, max(n_el, jf.plant.min_elements(n)), pzt_cross_stiffness=cross)
+        plant = loaded.truth_with(n)
         exact = impl.replace(integrator="exact")
         rows.append({"truth_modes": n, **evaluate_row(loaded, plant, ctrl, exact, _step(loaded, period))})
         tick(f"{n} modes")

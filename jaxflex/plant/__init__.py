@@ -11,10 +11,27 @@ table of a TOML file.
 from ._model import MAX_ELEMENTS as MAX_ELEMENTS
 from ._model import MAX_MODES as MAX_MODES
 from ._model import Model as Model
+from ._model import MotorElectrics as MotorElectrics
 from ._model import build_model as build_model
+from ._model import has_motor as has_motor
 from ._model import min_elements as min_elements
+from ._model import motor_of as motor_of
 from ._model import truth_model as truth_model
+from ._model import with_motor as with_motor
 from ._params import LinkParams as LinkParams
 from ._rig import Rig as Rig
 
-__all__ = ["MAX_ELEMENTS", "MAX_MODES", "LinkParams", "Model", "Rig", "build_model", "min_elements", "truth_model"]
+__all__ = [
+    "MAX_ELEMENTS",
+    "MAX_MODES",
+    "LinkParams",
+    "Model",
+    "MotorElectrics",
+    "Rig",
+    "build_model",
+    "has_motor",
+    "min_elements",
+    "motor_of",
+    "truth_model",
+    "with_motor",
+]

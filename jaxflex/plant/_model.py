@@ -251,3 +251,86 @@ def truth_model(params: LinkParams, n_modes: int = 4, n_elements: int | None = N
     elif have < n_modes:
         xi = jnp.concatenate([xi, jnp.broadcast_to(xi[..., -1:], (*xi.shape[:-1], n_modes - have))], axis=-1)
     return build_model(params.replace(xi=xi), n_elements, n_modes, **kwargs)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MotorElectrics:
+    """A voltage-driven DC motor: L di/dt = u_m - R i - k_b theta', torque k_t i (README, Model notes 21).
+
+    The paper's model is current-driven, torque = k_m u_m (``build_model``'s, the default everywhere).
+    ``with_motor(model, motor)`` adds the armature current as a state of a truth plant.
+
+    Attributes:
+        R: armature resistance [Ohm] (> 0).
+        L: armature inductance [H] (> 0).
+        k_t: torque constant [N m/A] (> 0).
+        k_b: back-EMF constant [V s/rad] (>= 0).
+    """
+
+    R: jax.Array
+    L: jax.Array
+    k_t: jax.Array
+    k_b: jax.Array
+
+    @classmethod
+    def create(cls, R: float = 1.0, L: float = 1e-3, k_t: float = 1.0, k_b: float = 0.0) -> MotorElectrics:
+        """A motor whose torque per volt at rest is k_t / R (1 N m/V by default, the paper's k_m) and whose
+        electrical pole is at R / L (1000 rad/s by default); k_b = 0: no back-EMF."""
+        for name, v in (("R", R), ("L", L), ("k_t", k_t), ("k_b", k_b)):
+            check_numeric(f"MotorElectrics.{name}", v)
+        motor = cls(*(jnp.asarray(v, dtype=float) for v in (R, L, k_t, k_b)))
+        motor.validate()
+        return motor
+
+    def validate(self) -> None:
+        if not is_concrete(self):
+            return
+        for name in ("R", "L", "k_t"):
+            v = float(np.asarray(getattr(self, name)))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"MotorElectrics.{name} must be finite and > 0, got {fmt(v)}")
+        kb = float(np.asarray(self.k_b))
+        if not (np.isfinite(kb) and kb >= 0):
+            raise ValueError(f"MotorElectrics.k_b must be finite and >= 0 [V s/rad], got {fmt(kb)}")
+
+
+def with_motor(model: Model, motor: MotorElectrics) -> Model:
+    """``model`` driven through ``motor``: the state [theta, a, theta', a', i] with the armature current i [A],
+
+        x' = A x + B_p u_p + (B_m / k_m) k_t i,    L i' = u_m - R i - k_b theta',
+
+    B_m, B_p the motor's and the PZTs' columns of B and k_m = f[0, 0] (the torque the paper's model puts
+    out per volt). A truth plant for the sampled loop only: a controller reads it through sensors (or the
+    first modes' coordinates), never its current. The modal matrices (M, K, f, ...) are the model's."""
+    if model.A.shape[-1] != 2 * (1 + model.n_modes):
+        raise ValueError("with_motor: the model has motor electrics already")
+    motor.validate()
+    n_x = model.n_states
+    dtype = jnp.result_type(model.A)
+    k_m = model.f[0, 0]
+    torque_per_amp = model.B[:, 0] / k_m * motor.k_t  # (n_x,)
+    A = jnp.zeros((n_x + 1, n_x + 1), dtype)
+    A = A.at[:n_x, :n_x].set(model.A).at[:n_x, n_x].set(torque_per_amp)
+    A = A.at[n_x, 1 + model.n_modes].set(-motor.k_b / motor.L).at[n_x, n_x].set(-motor.R / motor.L)
+    B = jnp.zeros((n_x + 1, model.n_inputs), dtype).at[:n_x, 1:].set(model.B[:, 1:]).at[n_x, 0].set(1.0 / motor.L)
+    C = jnp.concatenate([model.C, jnp.zeros((model.C.shape[0], 1), dtype)], axis=1)
+    return dataclasses.replace(model, A=A.astype(dtype), B=B.astype(dtype), C=C)
+
+
+def has_motor(model: Model) -> bool:
+    """Whether ``model`` carries the armature current as a state (``with_motor``)."""
+    return int(model.A.shape[-1]) == 2 * (1 + model.n_modes) + 1
+
+
+def motor_of(model: Model) -> MotorElectrics | None:
+    """The ``MotorElectrics`` a ``with_motor`` plant was built with (None for a current-driven model)."""
+    if not has_motor(model):
+        return None
+    n_x = 2 * (1 + model.n_modes)
+    n_q = n_x // 2
+    inv_L = model.B[n_x, 0]
+    L = 1.0 / inv_L
+    per_volt = jnp.linalg.solve(model.M, model.f[:, 0])[0] / model.f[0, 0]  # theta'' per N m / k_m
+    k_t = model.A[n_q, n_x] / per_volt
+    return MotorElectrics(R=-model.A[n_x, n_x] * L, L=L, k_t=k_t, k_b=-model.A[n_x, n_q] * L)

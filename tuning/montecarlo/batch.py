@@ -60,6 +60,7 @@ class BatchConfig:
     cross: bool
     tip_tol_m: float = 1e-4  # the tip band of the slew time [m]
     truth_modes: int = 0  # > n_modes: each sample's plant is its truth model with this many modes
+    motor: tuple[float, ...] | None = None  # (R, L, k_t, k_b) of the truth plant's motor electrics
 
 
 @jax.tree_util.register_dataclass
@@ -135,16 +136,18 @@ def build_plant(cfg: BatchConfig, params: jf.LinkParams) -> jf.Model:
     """The model of one sample's parameters (pure JAX): its truth model with ``cfg.truth_modes`` modes
     when that is more than the design model's."""
     if cfg.truth_modes > cfg.n_modes:
-        return jf.truth_model(params, cfg.truth_modes, cfg.n_elements, pzt_cross_stiffness=cfg.cross)
-    return jf.build_model(params, cfg.n_elements, cfg.n_modes, pzt_cross_stiffness=cfg.cross)
+        plant = jf.truth_model(params, cfg.truth_modes, cfg.n_elements, pzt_cross_stiffness=cfg.cross)
+    else:
+        plant = jf.build_model(params, cfg.n_elements, cfg.n_modes, pzt_cross_stiffness=cfg.cross)
+    return plant if cfg.motor is None else jf.with_motor(plant, jf.MotorElectrics(*map(jnp.asarray, cfg.motor)))
 
 
 def run_one(cfg: BatchConfig, shared: Shared, plant: jf.Model, item: Items) -> tuple[jf.Metrics, jax.Array]:
     """(``jf.Metrics``, input-gain error) of one sample on its plant (pure JAX)."""
     dtype = plant.M.dtype
     n_q = 1 + plant.n_modes
-    # An initial tip deflection in the first mode: phi_1(L) a_1 = tip.
-    x0 = jnp.zeros(2 * n_q, dtype).at[1].set(item.tip_deflection / plant.phi_tip[0])
+    # An initial tip deflection in the first mode: phi_1(L) a_1 = tip (a motor's current, if any, at 0).
+    x0 = jnp.zeros(plant.n_states, dtype).at[1].set(item.tip_deflection / plant.phi_tip[0])
     disturbance = jnp.zeros(n_q, dtype).at[0].set(item.disturbance_torque) if cfg.disturbed else None
     noise = jf.SensorNoise(item.noise_key, item.noise_on * shared.noise_std) if cfg.noisy else None
     implementation = shared.implementation

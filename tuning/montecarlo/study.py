@@ -48,6 +48,11 @@ def check_controller(controller: Any, problem: TuningProblem) -> None:
         )
 
 
+def _motor_tuple(plant: jf.Model) -> tuple[float, ...] | None:
+    motor = jf.plant.motor_of(plant)
+    return None if motor is None else tuple(float(getattr(motor, f)) for f in ("R", "L", "k_t", "k_b"))
+
+
 def _check_nominal(problem: TuningProblem, nominal: jf.LinkParams, n_elements: int, cross: bool) -> None:
     model = jf.build_model(nominal, n_elements, problem.model.n_modes, pzt_cross_stiffness=cross)
     a, b = np.asarray(model.A, float), np.asarray(problem.model.A, float)
@@ -185,6 +190,7 @@ def monte_carlo(
         n_modes=model.n_modes,
         cross=cross,
         truth_modes=problem.truth.n_modes if problem.truth.n_modes > model.n_modes else 0,
+        motor=_motor_tuple(problem.truth),
     )
     shared = Shared(
         controller=controller,
