@@ -855,6 +855,7 @@ def simulate_batch(
     record: Recorder | None = None,
     save_every: int | None = None,
     unroll: int = 1,
+    implementation: Continuous | Sampled = CONTINUOUS,
 ) -> Any:
     """``jax.vmap(simulate)`` over a batch of controllers (and references, initial states) on
     one plant, integrated state-major: the loop carries the states as one (n_states, B) array.
@@ -877,8 +878,9 @@ def simulate_batch(
             G=None)`` for a gain sweep over one decoupling.
         reference_axes: the same for the reference (default None: shared).
         x0: initial state, shape (n_states,) shared or (B, n_states) per trajectory.
-        t_final, dt, u_limit, disturbance, noise, record, save_every, unroll: as ``simulate``
-            (shared by every trajectory).
+        t_final, dt, u_limit, disturbance, noise, record, save_every, unroll, implementation: as
+            ``simulate`` (shared by every trajectory). A ``Sampled`` batch runs ``jax.vmap`` of the
+            sampled loop (batch-major), its first element checked as ``simulate`` checks one run.
 
     Returns:
         What ``jax.vmap(simulate)`` returns: ``record``'s result with a leading batch axis.
@@ -906,6 +908,32 @@ def simulate_batch(
         raise ValueError("simulate_batch: the batch is empty (B = 0)")
     first = _element(controllers, c_flags, 0)
     x0_one = None if x0 is None else (jnp.asarray(x0)[0] if x0_batched else x0)
+    if implementation is not CONTINUOUS:
+        check_implementation(implementation)
+    if isinstance(implementation, Sampled):
+        r_one = _element(reference, r_flags, 0)
+        args, statics = _prepare_sampled(plant, first, r_one, dt, x0_one, u_limit, disturbance, noise, implementation)
+        _check_batched_gains(controllers, c_flags, size)
+        c_axes = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(controllers), [0 if f else None for f in c_flags]
+        )
+        r_axes = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(reference), [0 if f else None for f in r_flags]
+        )
+        x0_all = jnp.asarray(x0, dtype=args[3].dtype) if x0_batched else args[3]
+        if x0_batched:
+            check_shape("x0", x0_all, (size, plant.n_states))
+
+        def one(c, r, z0):
+            return _run_sampled_jit(plant, c, r, z0, *args[4:], n_steps=n_steps, record=record, unroll=int(unroll),
+                                    **statics)  # fmt: skip
+
+        return jax.vmap(one, in_axes=(c_axes, r_axes, 0 if x0_batched else None))(controllers, reference, x0_all)
+    if is_stateful(controllers):
+        raise ValueError(
+            f"{type(controllers).__name__} carries a state from sample to sample: run it with "
+            "implementation=jaxflex.Sampled(period, delay, sensors)"
+        )
     # One trajectory's checks (types, shapes, the plant), the step size then for the whole batch.
     args = _prepare(plant, first, _element(reference, r_flags, 0), dt, x0_one, u_limit, disturbance, noise, step=False)
     _check_batched_gains(controllers, c_flags, size)

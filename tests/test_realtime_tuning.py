@@ -3,6 +3,7 @@ plants, the margins of the sampled loop (against python-control) and jaxflex val
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -190,3 +191,19 @@ def test_the_tuned_result_holds_with_quantisation_on(problem):
             lam, problem.controller.law.gains.k, problem.controller.law.gains.eps)))).cost)(
         problem.controller.law.gains.lam)  # fmt: skip
     assert np.all(np.isfinite(np.asarray(g))) and float(np.abs(g[0])) > 0
+
+
+def test_simulate_batch_runs_the_sampled_loop_as_a_loop_of_simulate(problem):
+    ctrl = problem.controller
+    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (3, *jnp.shape(a))), ctrl)
+    gains = dataclasses.replace(batch.law.gains, lam=jnp.asarray([[5.0], [7.0], [9.0]]))
+    batch = batch.replace(law=batch.law.replace(gains=gains))
+    run = dict(t_final=0.2, dt=problem.dt, implementation=problem.implementation)
+    trajs = jf.simulate_batch(problem.truth, batch, problem.reference, **run)
+    for j in range(3):
+        one = jax.tree_util.tree_map(lambda a, j=j: a[j], batch)
+        ref = jf.simulate(problem.truth, one, problem.reference, **run)
+        np.testing.assert_allclose(np.asarray(trajs.x[j]), np.asarray(ref.x), rtol=1e-12, atol=1e-15)
+    assert not np.allclose(np.asarray(trajs.x[0]), np.asarray(trajs.x[2]))
+    with pytest.raises(ValueError, match="carries a state"):
+        jf.simulate_batch(problem.truth, batch, problem.reference, t_final=0.2, dt=problem.dt)

@@ -125,6 +125,8 @@ def _check_batch(problem: TuningProblem, controllers: Any, axes: Any, n: int) ->
         lambda a, ax: jnp.broadcast_to(a, (n, *np.shape(a))) if ax is None else a, controllers, axes,
         is_leaf=lambda x: x is None,
     )  # fmt: skip
+    if problem.sampled:  # the sampled loop's checks run on the batch's first element (jf.simulate_batch)
+        return
     jf.check_step_size(problem.model, full, float(problem.dt), problem.limits if problem.saturate else None, batch=True)
 
 
@@ -233,13 +235,14 @@ def evaluate_batch(problem: TuningProblem, controllers: Any, *, chunk: int = 32)
     def run(c):
         # One plant: the batch runs state-major (jf.simulate_batch), each response then evaluated.
         trajs = jf.simulate_batch(
-            problem.model,
+            problem.truth,
             c,
             problem.reference,
             axes=axes,
             t_final=float(problem.t_final),
             dt=float(problem.dt),
             u_limit=problem.limits if problem.saturate else None,
+            implementation=problem.implementation,
         )
         ev = jax.vmap(lambda tr: evaluate_trajectory(problem, tr))(trajs)
         return ev.cost, ev.metrics, ev.feasible
