@@ -32,15 +32,45 @@ import numpy as np
 from .argtypes import non_negative_int, positive_int, seed
 from .montecarlo.cli import add_uncertainty_args, uncertainty_from_args
 from .montecarlo.stats import slew_time_percentiles
+from .space import law_of
 from .structures import REFERENCES, SLEW_T_FINAL, STRUCTURES, is_paper_job, slew_problem, structure_space
 
 #: The rows of a full comparison: every structure on every reference.
 ROWS = tuple((s, r) for s in STRUCTURES for r in REFERENCES)
 
 
-def _row_problem(structure: str, reference: str, t_final: float | None, model: Any = None):
-    overrides = {} if t_final is None or is_paper_job(structure, reference) else {"t_final": t_final}
+def _row_problem(structure: str, reference: str, t_final: float | None, model: Any = None, *,
+                 sampled: bool = False, params: Any = None):  # fmt: skip
+    """A row's job: a slew row in the real-time loop when ``sampled`` (the paper's job stays continuous)."""
+    paper = is_paper_job(structure, reference)
+    overrides = {} if t_final is None or paper else {"t_final": t_final}
+    if sampled and not paper:
+        return slew_problem(structure, reference, model=model, params=params, realtime=True, **overrides)
     return slew_problem(structure, reference, model=model, **overrides)
+
+
+def _loop_columns(problem, controller) -> dict[str, Any]:
+    """The real-time loop's columns of a row: the sampled loop's spectral radius on the truth plant and
+    its margins at the motor input (``jf.loop_margins``); None for a row of the continuous loop."""
+    import jaxflex as jf
+
+    if not problem.sampled:
+        return {"loop": "continuous", "spectral_radius": None, "gain_margin": None, "phase_margin_deg": None,
+                "delay_margin_s": None}  # fmt: skip
+    n = problem.model.n_modes
+    radius = jf.sampled_spectral_radius(problem.truth, controller, problem.implementation, design_modes=n)
+    m = jf.loop_margins(problem.truth, controller, problem.implementation, design_modes=n)
+
+    def finite(v):
+        return float(v) if math.isfinite(float(v)) else None
+
+    return {
+        "loop": "sampled",
+        "spectral_radius": radius,
+        "gain_margin": finite(m["gain_margin"]),
+        "phase_margin_deg": finite(m["phase_margin_deg"]),
+        "delay_margin_s": finite(m["delay_margin_s"]),
+    }
 
 
 def _tune_row(problem, structure: str, reference: str, iterations: int, **kwargs):
@@ -90,11 +120,21 @@ def _nominal(summary: dict) -> dict[str, Any]:
 
 def format_rows(rows: list[dict], limits: Any) -> str:
     """The comparison table as text."""
-    head = ["row", "slew [s]", "motor [V]", "PZT [V]", "tip [mm]", "pass", "p50 [s]", "p95 [s]"]
+    head = ["row", "slew [s]", "motor [V]", "PZT [V]", "tip [mm]", "pass", "p50 [s]", "p95 [s]", "radius", "GM",
+            "PM [deg]", "delay margin [s]"]  # fmt: skip
     lines = []
     for r in rows:
         n = r["nominal"]
         mc = r["montecarlo"]
+        lp = r.get("loop_columns") or {}
+
+        def opt(v, f="{:.3g}"):
+            return "-" if v is None else f.format(v)
+
+        if n is None:  # the row could not run (its starting controller is unstable in the loop)
+            lines.append([r["name"], "unstable", "-", "-", "-", f"{mc['pass_rate']:.1%}", "-", "-",
+                          opt(lp.get("spectral_radius"), "{:.4f}"), "-", "-", "-"])  # fmt: skip
+            continue
         t = "not done" if n["slew_time_s"] is None else f"{n['slew_time_s']:.3f}"
 
         def pct(v):
@@ -103,7 +143,8 @@ def format_rows(rows: list[dict], limits: Any) -> str:
         lines.append([
             r["name"], t, f"{n['peak_voltage_V'][0]:.3g}", f"{max(n['peak_voltage_V'][1:], default=0.0):.3g}",
             f"{n['max_tip_m'] * 1e3:.3g}", f"{mc['pass_rate']:.1%}", pct(mc["slew_time_p50_s"]),
-            pct(mc["slew_time_p95_s"]),
+            pct(mc["slew_time_p95_s"]), opt(lp.get("spectral_radius"), "{:.5f}"), opt(lp.get("gain_margin")),
+            opt(lp.get("phase_margin_deg")), opt(lp.get("delay_margin_s")),
         ])  # fmt: skip
     widths = [max(len(head[j]), *(len(line[j]) for line in lines)) for j in range(len(head))]
     out = ["  ".join(h.ljust(w) if j == 0 else h.rjust(w) for j, (h, w) in enumerate(zip(head, widths)))]
@@ -118,13 +159,20 @@ def _write_csv(rows: list[dict], path: pathlib.Path) -> None:
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["row", "structure", "reference", "robust", "slew_time_s", "peak_motor_V", "peak_pzt_V", "max_tip_m",
-                "pass_rate", "slew_time_p50_s", "slew_time_p95_s", "diverged", "over_voltage", "not_done"])  # fmt: skip
+                "pass_rate", "slew_time_p50_s", "slew_time_p95_s", "diverged", "over_voltage", "not_done",
+                "spectral_radius", "gain_margin", "phase_margin_deg", "delay_margin_s"])  # fmt: skip
     for r in rows:
         n, mc = r["nominal"], r["montecarlo"]
+        lp = r.get("loop_columns") or {}
+        loop = [lp.get(k) for k in ("spectral_radius", "gain_margin", "phase_margin_deg", "delay_margin_s")]
+        if n is None:
+            w.writerow([r["name"], r["structure"], r["reference"], int(r["robust"]), None, None, None, None,
+                        mc["pass_rate"], None, None, None, None, None, *loop])  # fmt: skip
+            continue
         w.writerow([r["name"], r["structure"], r["reference"], int(r["robust"]), n["slew_time_s"],
                     n["peak_voltage_V"][0], max(n["peak_voltage_V"][1:], default=0.0), n["max_tip_m"],
                     mc["pass_rate"], mc["slew_time_p50_s"], mc["slew_time_p95_s"], mc["diverged"],
-                    mc["over_voltage"], mc["not_done"]])  # fmt: skip
+                    mc["over_voltage"], mc["not_done"], *loop])  # fmt: skip
     jf.io.atomic_write_text(path, buf.getvalue())
 
 
@@ -196,19 +244,33 @@ def run(args: argparse.Namespace) -> int:
             "iterations": args.iterations,
             "spec": jf.Spec().to_dict(),
             "plant": rig.to_table(),
+            "implementation": args.implementation,
             "closed_loop": closed,
             "wall_time_s": time.perf_counter() - t0,
         }
         jf.io.atomic_write_json(out / "comparison.json", doc)
 
+    sampled = args.implementation == "sampled"
     for structure, reference in rows_wanted:
         name = f"{structure}:{reference}"
-        problem = _row_problem(structure, reference, args.t_final, model)
+        problem = _row_problem(structure, reference, args.t_final, model, sampled=sampled, params=rig.params)
         if name in done:
             rows.append(done[name])
             bar.update(1, f"{name} (from the previous run)")
             continue
         t_row = time.perf_counter()
+        try:
+            problem.check_loop()
+        except ValueError as exc:  # the structure's start is unstable in this loop: a row that cannot run
+            rows.append({
+                "name": name, "structure": structure, "reference": reference, "robust": False,
+                "t_final": problem.t_final, "dt": problem.dt, "nominal": None, "error": str(exc),
+                "montecarlo": {"pass_rate": 0.0, "n_pass": 0, "slew_time_p50_s": None, "slew_time_p95_s": None},
+                "loop_columns": _loop_columns(problem, problem.controller), "wall_time_s": time.perf_counter() - t_row,
+            })  # fmt: skip
+            save()
+            bar.update(1, f"{name}: unstable at the start")
+            continue
         result = _tune_row(problem, structure, reference, args.iterations)
         mc = _mc_row(problem, result.controller, result.reference, holdout, rig)
         row = {
@@ -220,6 +282,7 @@ def run(args: argparse.Namespace) -> int:
             "dt": problem.dt,
             "nominal": _nominal(result.summary["tuned"]),
             "montecarlo": mc,
+            "loop_columns": _loop_columns(problem, result.controller),
             "reference_tuned": reference_report(result.reference),
             "wall_time_s": time.perf_counter() - t_row,
         }
@@ -231,7 +294,7 @@ def run(args: argparse.Namespace) -> int:
         bar.update(1, f"{name}: pass {mc['pass_rate']:.1%}")
 
     ranked = sorted(
-        (r for r in rows if not r["robust"]),
+        (r for r in rows if not r["robust"] and r["nominal"] is not None),
         key=lambda r: (-r["montecarlo"]["pass_rate"], r["montecarlo"]["slew_time_p95_s"] or math.inf),
     )
     for r in ranked[: args.robust_best]:
@@ -241,7 +304,8 @@ def run(args: argparse.Namespace) -> int:
             bar.update(1, f"{name} (from the previous run)")
             continue
         if r["name"] not in tuned:  # a resumed row: tune it again to start from it
-            problem = _row_problem(r["structure"], r["reference"], args.t_final, model)
+            problem = _row_problem(r["structure"], r["reference"], args.t_final, model, sampled=sampled,
+                                   params=rig.params)  # fmt: skip
             res = _tune_row(problem, r["structure"], r["reference"], args.iterations)
             tuned[r["name"]] = (problem, res.controller, res.reference)
         problem, ctrl, ref = tuned[r["name"]]
@@ -257,6 +321,7 @@ def run(args: argparse.Namespace) -> int:
         mc = _mc_row(rp, res.controller, res.reference, holdout, rig)
         rows.append({
             **r, "name": name, "robust": True, "nominal": _nominal(res.summary["tuned"]), "montecarlo": mc,
+            "loop_columns": _loop_columns(rp, res.controller),
             "reference_tuned": reference_report(res.reference), "wall_time_s": time.perf_counter() - t_row,
             "n_train": args.robust,
         })  # fmt: skip
@@ -279,12 +344,14 @@ def run(args: argparse.Namespace) -> int:
             continue
         problem, ctrl, ref = tuned[r["name"]]
         t_show = round(2 * SLEW_T_FINAL / problem.dt) * problem.dt
-        trajs[r["name"]] = jf.simulate(problem.model, ctrl, ref, t_final=t_show, dt=problem.dt)
+        trajs[r["name"]] = jf.simulate(problem.truth, ctrl, ref, t_final=t_show, dt=problem.dt,
+                                       implementation=problem.implementation)  # fmt: skip
     if trajs:
         first = next(iter(tuned.values()))[0]
         plot_trajectory(trajs, out / "responses.png", limits, float(np.asarray(first.model.length)))
     if trajs:
-        closed.update(closed_loop_bode({n: tuned[n][1] for n in trajs}, model, out / "closed_loop_bode.png"))
+        # (of each continuous law on the design model: the sampled loops' margins are the table's columns)
+        closed.update(closed_loop_bode({n: law_of(tuned[n][1]) for n in trajs}, model, out / "closed_loop_bode.png"))
     _write_csv(rows, out / "comparison.csv")
     save()
     print(f"wrote {out}/comparison.json, comparison.csv, responses.png, closed_loop_bode.png, rows/*/controller.json "
@@ -309,6 +376,13 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=seed, default=0, help="PRNG seed of the training plants (default 0)")
     p.add_argument("--t-final", type=float, help=f"horizon of the slew rows [s] (default {SLEW_T_FINAL:g})")
     p.add_argument("--resume", action="store_true", help="keep the rows of OUT/comparison.json, run the rest")
+    p.add_argument(
+        "--implementation",
+        choices=("sampled", "continuous"),
+        default="sampled",
+        help="the slew rows' loop: sampled (default: jaxflex tune's real-time loop, on a 4-mode truth plant) or "
+        "continuous (the idealised loop); the paper's rows run continuous",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_uncertainty_args(p)
     p.set_defaults(func=run)
