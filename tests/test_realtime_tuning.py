@@ -207,3 +207,26 @@ def test_simulate_batch_runs_the_sampled_loop_as_a_loop_of_simulate(problem):
     assert not np.allclose(np.asarray(trajs.x[0]), np.asarray(trajs.x[2]))
     with pytest.raises(ValueError, match="carries a state"):
         jf.simulate_batch(problem.truth, batch, problem.reference, t_final=0.2, dt=problem.dt)
+
+
+def test_compare_rows_run_in_the_real_loop_and_an_unstable_start_is_a_row(problem):
+    from tuning import compare
+
+    row = compare._row_problem("collocated", "quintic", None, problem.model, sampled=True)
+    assert row.sampled and row.truth.n_modes == TRUTH_MODES
+    paper = compare._row_problem("decoupled", "step", None, problem.model, sampled=True)
+    assert not paper.sampled  # the paper's job keeps its loop
+    cols = compare._loop_columns(row, row.controller)
+    assert cols["loop"] == "sampled" and cols["spectral_radius"] < 1 and cols["delay_margin_s"] > 0
+    assert compare._loop_columns(paper, paper.controller)["spectral_radius"] is None
+    unstable = compare._row_problem("decoupled", "quintic", None, problem.model, sampled=True)
+    with pytest.raises(ValueError, match="unstable"):
+        unstable.check_loop()
+    failed = {"name": "decoupled:quintic", "nominal": None, "montecarlo": {"pass_rate": 0.0},
+              "loop_columns": compare._loop_columns(unstable, unstable.controller)}  # fmt: skip
+    assert failed["loop_columns"]["spectral_radius"] > 1
+    ok = {"name": "collocated:quintic", "montecarlo": {"pass_rate": 1.0, "slew_time_p50_s": 0.7,
+          "slew_time_p95_s": 0.75}, "nominal": {"slew_time_s": 0.7, "peak_voltage_V": [9.0, 0.0, 0.0],
+          "max_tip_m": 1.6e-3}, "loop_columns": cols}  # fmt: skip
+    text = compare.format_rows([ok, failed], row.limits)
+    assert "unstable" in text.splitlines()[2] and "delay margin" in text.splitlines()[0]
