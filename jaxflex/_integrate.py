@@ -715,13 +715,15 @@ def _prepare_sampled(plant, controller, reference, dt, x0, u_limit, disturbance,
             f"{type(controller).__name__} reads sensors: give them, implementation=jaxflex.Sampled(..., sensors=...)"
         )
     n_sub = implementation.substeps(dt)
-    own_delay = getattr(controller, "delay", None)
-    if isinstance(own_delay, int) and own_delay != implementation.delay:
-        raise ValueError(
-            f"{type(controller).__name__}.delay = {own_delay} sample(s) but the loop's Sampled.delay = "
-            f"{implementation.delay}: its estimator would be told the wrong applied input; build it with "
-            f"delay={implementation.delay}"
-        )
+    if hasattr(controller, "check_loop"):  # (jaxflex.OutputFeedback: its delay, period and sensors)
+        controller.check_loop(implementation)
+    if (
+        getattr(controller, "reads_sensors", False)
+        and getattr(controller, "u_limit", 0) is None
+        and u_limit is not None
+    ):
+        # the plant saturates: tell the estimator the applied (clipped) input
+        controller = dataclasses.replace(controller, u_limit=_as_limit(u_limit, plant.n_inputs, dtype))
     design = truncate(plant, design_modes) if is_concrete(plant) else None
     if design is not None and hasattr(controller, "validate") and is_concrete(controller):
         controller.validate(design)

@@ -197,6 +197,15 @@ def _zero_setpoint(n_out: int, dtype: Any) -> Setpoint:
     return Setpoint(jnp.zeros(n_out, dtype))
 
 
+def _default_design_modes(plant: Model, controller: Any, reference: Any) -> int:
+    """The controller's design modes: the reference's outputs less one, else what an output-feedback
+    controller's estimator says, else the plant's."""
+    if reference is not None:
+        return design_outputs(reference) - 1
+    own = controller.design_modes() if hasattr(controller, "design_modes") else None
+    return plant.n_modes if own is None else own
+
+
 def _measurement_matrix(plant: Model, sensors: Sensors | None, design_modes: int) -> jax.Array:
     if sensors is not None:
         return sensors.matrix(plant)
@@ -231,7 +240,7 @@ def sampled_loop_matrix(plant: Model, controller: Any, implementation: Sampled, 
     ``design_modes``: the controller's modes (default: ``reference``'s outputs less one, or the
     plant's)."""
     if design_modes is None:
-        design_modes = plant.n_modes if reference is None else design_outputs(reference) - 1
+        design_modes = _default_design_modes(plant, controller, reference)
     dtype = jnp.result_type(plant.A)
     C_y = _measurement_matrix(plant, implementation.sensors, design_modes)
     n_y, n_x, n_u = C_y.shape[0], plant.n_states, plant.n_inputs
@@ -263,7 +272,7 @@ def loop_at_input(plant: Model, controller: Any, implementation: Sampled, design
     sample period per step: w_k is that input's applied voltage over [t_k, t_k+1), y_k the command the
     loop would apply there. Closing w = y gives ``sampled_loop_matrix``; the loop gain (negative
     feedback) is L(z) = -C (z I - A)^-1 B."""
-    design_modes = plant.n_modes if design_modes is None else design_modes
+    design_modes = _default_design_modes(plant, controller, None) if design_modes is None else design_modes
     M = np.asarray(sampled_loop_matrix(plant, controller, implementation, design_modes), dtype=float)
     n_x, n_u, d = plant.n_states, plant.n_inputs, implementation.delay
     dtype = jnp.result_type(plant.A)
@@ -334,7 +343,7 @@ def sampled_spectral_radius(plant: Model, controller: Any, implementation: Sampl
                             design_modes: int | None = None) -> float:  # fmt: skip
     """max |eig| of ``sampled_loop_matrix``: the linearised sampled loop is stable when it is < 1."""
     if design_modes is None:
-        design_modes = plant.n_modes if reference is None else design_outputs(reference) - 1
+        design_modes = _default_design_modes(plant, controller, reference)
     with jax.ensure_compile_time_eval() if tracing() else _null():
         return float(np.asarray(_radius(plant, controller, implementation, int(design_modes))))
 

@@ -140,18 +140,22 @@ class Sensors:
 
     def check(self, plant: Model | None = None) -> None:
         """Raise ``ValueError`` naming a sensor setting out of range (concrete values only)."""
-        if not is_concrete(self):
-            return
+        # each field on its own: under vmap over the key (or a noise level) the others are still concrete
         for name in ("tach_std", "film_std"):
-            arr = np.asarray(getattr(self, name), dtype=float)
-            if not np.all(np.isfinite(arr) & (arr >= 0)):
-                raise ValueError(f"sensors.{name} must be finite and >= 0, got {fmt(arr)}")
-        gain = np.asarray(self.film_gain, dtype=float)
-        if not np.all(np.isfinite(gain) & (gain != 0)):
-            raise ValueError(f"sensors.film_gain must be finite and non-zero [V per unit strain], got {fmt(gain)}")
-        z = float(np.asarray(self.film_z))
-        if not (math.isfinite(z) and z > 0):
-            raise ValueError(f"sensors.film_z must be finite and > 0 [m], got {fmt(z)}")
+            if is_concrete(getattr(self, name)):
+                arr = np.asarray(getattr(self, name), dtype=float)
+                if not np.all(np.isfinite(arr) & (arr >= 0)):
+                    raise ValueError(f"sensors.{name} must be finite and >= 0, got {fmt(arr)}")
+        if is_concrete(self.film_gain):
+            gain = np.asarray(self.film_gain, dtype=float)
+            if not np.all(np.isfinite(gain) & (gain != 0)):
+                raise ValueError(f"sensors.film_gain must be finite and non-zero [V per unit strain], got {fmt(gain)}")
+        if is_concrete(self.film_z):
+            z = float(np.asarray(self.film_z))
+            if not (math.isfinite(z) and z > 0):
+                raise ValueError(f"sensors.film_z must be finite and > 0 [m], got {fmt(z)}")
+        if not is_concrete(self.films):
+            return
         films = np.asarray(self.films, dtype=float)
         length = None if plant is None or not is_concrete(plant.length) else float(np.asarray(plant.length))
         for i, (r_s, r_e) in enumerate(films):

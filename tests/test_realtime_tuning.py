@@ -230,3 +230,47 @@ def test_compare_rows_run_in_the_real_loop_and_an_unstable_start_is_a_row(proble
           "max_tip_m": 1.6e-3}, "loop_columns": cols}  # fmt: skip
     text = compare.format_rows([ok, failed], row.limits)
     assert "unstable" in text.splitlines()[2] and "delay margin" in text.splitlines()[0]
+
+
+def test_an_output_feedback_built_for_another_loop_is_refused(problem, tmp_path):
+    impl, ctrl, m = problem.implementation, problem.controller, problem.model
+    run = dict(t_final=0.01, dt=problem.dt)
+    no_tach = impl.replace(sensors=impl.sensors.replace(tachometer=False))
+    with pytest.raises(ValueError, match="reads a tachometer"):
+        jf.simulate(problem.truth, ctrl, problem.reference, implementation=no_tach, **run)
+    with pytest.raises(ValueError, match=r"period = 0\.001 s but the loop samples every 0\.002 s"):
+        jf.simulate(problem.truth, ctrl, problem.reference, implementation=impl.replace(period=2e-3), **run)
+    obs = ctrl.replace(estimator=jf.Observer.kalman(m, impl.sensors, impl.period))
+    few = impl.replace(sensors=jf.Sensors.create(films=()))
+    with pytest.raises(ValueError, match="built for 4 measurements and the sensors give 2"):
+        jf.simulate(problem.truth, obs.replace(estimator=obs.estimator), problem.reference, implementation=few, **run)
+    # the design model's size comes from the estimator: no design_modes needed on a truth plant
+    assert jf.sampled_spectral_radius(problem.truth, obs, impl) == pytest.approx(
+        jf.sampled_spectral_radius(problem.truth, obs, impl, design_modes=2), rel=1e-12
+    )
+    # controller.json keeps the estimator's kind and rate, and refuses a period its fields disagree with
+    diff = ctrl.replace(estimator=jf.HubEstimator.create(m, impl.period, rate="difference", cutoff=20.0))
+    path = tmp_path / "controller.json"
+    write_controller(path, problem.replace(controller=diff), diff, problem.reference)
+    assert read_controller(path).controller.estimator.rate == "difference"
+    record = json.loads(path.read_text())
+    record["implementation"]["period_s"] = 2e-3
+    path.write_text(json.dumps(record))
+    with pytest.raises(ValueError, match="fields and implementation disagree"):
+        read_controller(path)
+    write_controller(path, problem.replace(controller=obs), obs, problem.reference)
+    assert isinstance(read_controller(path).controller.estimator, jf.Observer)
+
+
+def test_sensor_fields_are_checked_under_vmap_over_the_key(problem):
+    impl = problem.implementation
+    bad = impl.replace(sensors=impl.sensors.replace(films=jnp.asarray([[0.9, 1.5], [0.15, 0.175]])))
+    keys = jnp.stack([impl.sensors.key_data, impl.sensors.key_data + 1])
+
+    def run(key):
+        i = bad.replace(sensors=bad.sensors.replace(key_data=key))
+        return jf.simulate(problem.truth, problem.controller, problem.reference, t_final=0.01, dt=problem.dt,
+                           implementation=i).x[-1]  # fmt: skip
+
+    with pytest.raises(ValueError, match=r"sensors\.films\[0\]"):
+        jax.vmap(run)(keys)

@@ -234,6 +234,26 @@ def implementation_record(problem: Any, controller: Any) -> dict[str, Any]:
     return out
 
 
+def _estimator_as_recorded(template: Any, record: dict, model: jf.Model, implementation: Any) -> Any:
+    """``template`` (an output-feedback controller) with the estimator kind and rate the record names."""
+    if not isinstance(template, jf.OutputFeedback):
+        return template
+    est = (record.get("implementation") or {}).get("estimator")
+    if not isinstance(est, dict):
+        raise ValueError(f"implementation.estimator must be a JSON object (kind hub or observer), got {_show(est)}")
+    kind, period = est.get("kind"), implementation.period
+    if kind == "hub":
+        rate = est.get("rate")
+        if rate not in ("tachometer", "difference"):
+            raise ValueError(f"implementation.estimator.rate must be 'tachometer' or 'difference', got {_show(rate)}")
+        new = jf.HubEstimator.create(model, period, rate=rate, cutoff=1.0)
+    elif kind == "observer":
+        new = jf.Observer.kalman(model, implementation.sensors, period)
+    else:
+        raise ValueError(f"implementation.estimator.kind must be 'hub' or 'observer', got {_show(kind)}")
+    return template.replace(estimator=new)
+
+
 def implementation_from(record: dict, model: jf.Model) -> tuple[Any, int]:
     """(the ``jf.Sampled`` or ``jf.Continuous`` of a record's ``implementation``, the truth plant's modes)."""
     impl = record.get("implementation") or {"kind": "continuous"}
@@ -566,17 +586,25 @@ def read_controller(path: str | pathlib.Path) -> LoadedController:
         if isinstance(implementation, jf.Sampled):
             implementation.substeps(dt)
         template = build_structure(name, model, None, switching, dt=dt, implementation=implementation)
+        template = _estimator_as_recorded(template, record, model, implementation)
         fields = _section(record, "fields")
         leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
         new = []
         for p, leaf in leaves:
             key = _key(p)
+            if key not in fields:
+                raise ValueError(f"fields lacks {key!r}, which the {name} controller in this loop holds")
             value = jnp.asarray(_numbers(f"fields.{key}", fields[key]), dtype=leaf.dtype)
             if value.shape != leaf.shape:
                 raise ValueError(f"fields.{key} must have shape {leaf.shape}, got {value.shape}")
             new.append(value)
         controller = jax.tree_util.tree_unflatten(treedef, new)
         controller.validate(model)
+        if isinstance(controller, jf.OutputFeedback):
+            try:
+                controller.check_loop(implementation)
+            except ValueError as exc:
+                raise ValueError(f"fields and implementation disagree: {exc}") from None
         _check_sections(record, controller, model, name)
         reference = _reference_from(record["reference"], model)
         reference.validate(model.n_outputs)

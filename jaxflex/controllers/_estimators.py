@@ -296,6 +296,44 @@ class OutputFeedback(Controller):
     def __call__(self, t, x, reference):
         raise ValueError("OutputFeedback carries a state: run it with implementation=jaxflex.Sampled(...)")
 
+    def check_loop(self, implementation: Any) -> None:
+        """Raise ``ValueError`` unless this controller was built for ``implementation`` (a ``jf.Sampled``):
+        the same delay, an estimator at the same period reading the sensors it was built for."""
+        if self.delay != implementation.delay:
+            raise ValueError(
+                f"OutputFeedback.delay = {self.delay} sample(s) but the loop's Sampled.delay = {implementation.delay}: "
+                f"its estimator would be told the wrong applied input; build it with delay={implementation.delay}"
+            )
+        sensors, est = implementation.sensors, self.estimator
+        if isinstance(est, HubEstimator):
+            if (
+                is_concrete(est.period)
+                and abs(float(est.period) - implementation.period) > 1e-9 * implementation.period
+            ):
+                raise ValueError(
+                    f"the HubEstimator's period = {float(est.period):g} s but the loop samples every "
+                    f"{implementation.period:g} s: build it with HubEstimator.create(model, {implementation.period:g})"
+                )
+            if est.rate == "tachometer" and sensors is not None and not sensors.tachometer:
+                raise ValueError(
+                    "the HubEstimator reads a tachometer (rate='tachometer') and the sensors have none "
+                    "(Sensors.tachometer = False): use rate='difference'"
+                )
+        elif isinstance(est, Observer) and sensors is not None:
+            n_y = int(est.C_y.shape[-2])
+            if n_y != sensors.n_measurements:
+                raise ValueError(
+                    f"the Observer was built for {n_y} measurements and the sensors give {sensors.n_measurements} "
+                    f"({', '.join(sensors.names())}): build it with Observer.kalman(model, sensors, period)"
+                )
+
+    def design_modes(self) -> int | None:
+        """The design model's modes, from the estimator's state size (None if it does not say)."""
+        n = getattr(self.estimator, "n_states", None)
+        if n is None and isinstance(self.estimator, Observer):
+            n = int(self.estimator.Phi.shape[-1])
+        return None if n is None else int(n) // 2 - 1
+
     def validate(self, plant: Model) -> None:
         if hasattr(self.law, "validate"):
             self.law.validate(plant)

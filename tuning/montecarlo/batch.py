@@ -136,7 +136,8 @@ def build_plant(cfg: BatchConfig, params: jf.LinkParams) -> jf.Model:
     """The model of one sample's parameters (pure JAX): its truth model with ``cfg.truth_modes`` modes
     when that is more than the design model's."""
     if cfg.truth_modes > cfg.n_modes:
-        plant = jf.truth_model(params, cfg.truth_modes, cfg.n_elements, pzt_cross_stiffness=cfg.cross)
+        n_el = max(cfg.n_elements, jf.plant.min_elements(cfg.truth_modes))
+        plant = jf.truth_model(params, cfg.truth_modes, n_el, pzt_cross_stiffness=cfg.cross)
     else:
         plant = jf.build_model(params, cfg.n_elements, cfg.n_modes, pzt_cross_stiffness=cfg.cross)
     return plant if cfg.motor is None else jf.with_motor(plant, jf.MotorElectrics(*map(jnp.asarray, cfg.motor)))
@@ -155,7 +156,10 @@ def run_one(cfg: BatchConfig, shared: Shared, plant: jf.Model, item: Items) -> t
     if sensors is not None:  # each sample's own sensor noise
         key = jax.random.fold_in(jax.random.wrap_key_data(sensors.key_data), item.noise_key[0])
         key = jax.random.fold_in(key, item.noise_key[-1])
-        implementation = implementation.replace(sensors=sensors.replace(key_data=jax.random.key_data(key)))
+        # the nominal plant (noise_on 0) is read without noise; quantisation stays
+        own = sensors.replace(key_data=jax.random.key_data(key), tach_std=sensors.tach_std * item.noise_on,
+                              film_std=sensors.film_std * item.noise_on)  # fmt: skip
+        implementation = implementation.replace(sensors=own)
         noise = None
     run = functools.partial(
         jf.simulate,

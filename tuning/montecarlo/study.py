@@ -168,6 +168,11 @@ def monte_carlo(
             raise ValueError(f"uncertainty must be a tuning.Uncertainty, got {type(uncertainty).__name__}")
         uncertainty.validate(model.n_states)
         noise_std = uncertainty.noise_vector(model.n_states)
+    if noise_std is not None and getattr(problem.implementation, "sensors", None) is not None:
+        raise ValueError(
+            "uncertainty.noise_std is noise on the exact state; this loop reads sensors with noise of their own "
+            "(jf.Sensors: tach_std, film_std, the encoder): set the noise there"
+        )
     u_limit = jnp.asarray(problem.limits, dtype) if problem.saturate else None
     # The one step-size check (RK4's stability on the linearised nominal loop), before any batch.
     problem.check_loop(controller)
