@@ -75,6 +75,11 @@ class Sampled:
             design model, plus ``simulate``'s ``noise`` if given).
         integrator: the plant between samples: ``"rk4"`` at dt (default) or ``"exact"`` (its
             matrix exponential over dt: exact for the linear plant, no step-size limit) (static).
+
+    A stored ``Trajectory``'s ``u`` is the command held over each step (computed ``delay`` samples
+    earlier); its ``aux`` is the law's at the latest sample, whose command is applied later. The
+    stability check refuses a spectral radius >= 1, so a controller state that nothing drives back (a
+    sample counter: an eigenvalue of exactly 1) is refused too.
     """
 
     INTEGRATORS: ClassVar[tuple[str, ...]] = INTEGRATORS

@@ -709,7 +709,7 @@ def _run_simulate(args: Any) -> int:
                 f"controller of {args.controller} was built for {loaded.model.n_modes} and {loaded.model.n_inputs - 1}"
             )
         on = f"the rig of {args.config}"
-        if loaded.sampled and loaded.truth_modes > plant.n_modes:
+        if loaded.sampled and (loaded.truth_modes > plant.n_modes or loaded.motor is not None):
             rig = cfg["rig"]
             plant = dataclasses.replace(loaded, rig=rig).truth()
             on += f" as a truth plant of {loaded.truth_modes} modes"
