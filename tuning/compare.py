@@ -45,7 +45,12 @@ def _row_problem(structure: str, reference: str, t_final: float | None, model: A
     paper = is_paper_job(structure, reference)
     overrides = {} if t_final is None or paper else {"t_final": t_final}
     if sampled and not paper:
-        return slew_problem(structure, reference, model=model, params=params, realtime=True, **overrides)
+        problem = slew_problem(structure, reference, model=model, params=params, realtime=True, **overrides)
+        fastest = float(np.max(np.abs(np.linalg.eigvals(np.asarray(problem.truth.A, dtype=float)))))
+        if problem.dt * fastest > 0.999 * 2.78:  # a step row's dt = 1 ms: RK4 cannot hold the truth modes
+            impl = problem.implementation.replace(integrator="exact")
+            problem = problem.replace(implementation=impl)
+        return problem
     return slew_problem(structure, reference, model=model, **overrides)
 
 
@@ -132,7 +137,8 @@ def format_rows(rows: list[dict], limits: Any) -> str:
             return "-" if v is None else f.format(v)
 
         if n is None:  # the row could not run (its starting controller is unstable in the loop)
-            lines.append([r["name"], "unstable", "-", "-", "-", f"{mc['pass_rate']:.1%}", "-", "-",
+            why = "unstable" if "unstable" in r.get("error", "unstable") else "refused"
+            lines.append([r["name"], why, "-", "-", "-", f"{mc['pass_rate']:.1%}", "-", "-",
                           opt(lp.get("spectral_radius"), "{:.4f}"), "-", "-", "-"])  # fmt: skip
             continue
         t = "not done" if n["slew_time_s"] is None else f"{n['slew_time_s']:.3f}"
