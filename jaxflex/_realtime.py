@@ -301,8 +301,9 @@ def loop_margins(plant: Model, controller: Any, implementation: Sampled, design_
                  input: int = 0, n_points: int = 4000) -> dict[str, float]:  # fmt: skip
     """Classical margins of the sampled loop broken at plant input ``input`` (``loop_at_input``), from its
     frequency response on z = exp(j w T_s), w up to the Nyquist rate pi / T_s: the gain margin [-] and its
-    frequency, the phase margin [deg] and its crossover, and the delay margin [s] (phase margin / crossover:
-    the extra delay that destabilises the loop). The smallest of each over all crossovers; inf where none."""
+    frequency, the phase margin [deg] and its crossover, and the delay margin [s] (the smallest extra delay
+    that brings a crossover's phase to -180 deg: its phase margin, taken in [0, 360) deg, over its
+    frequency). The smallest of each over all crossovers; inf where none."""
     A, B, C = loop_at_input(plant, controller, implementation, design_modes, input)
     T = implementation.period
     w = np.geomspace(1e-2, np.pi / T, n_points)
@@ -324,7 +325,8 @@ def loop_margins(plant: Model, controller: Any, implementation: Sampled, design_
         pm = pm - 360.0 if pm > 180.0 else pm
         if pm < out["phase_margin_deg"]:
             out.update(phase_margin_deg=pm, gain_crossover_rad_s=float(wc))
-        dm = math.radians(pm) / wc if pm > 0 else 0.0
+        # the extra delay that turns this crossover's phase to -180 deg: its margin taken in [0, 360)
+        dm = math.radians(pm % 360.0) / wc
         out["delay_margin_s"] = min(out["delay_margin_s"], dm)
     wrapped = (phase + math.pi) % (2 * math.pi) - math.pi  # angle in (-pi, pi]: a phase of -180 deg is +-pi
     for i in np.nonzero(np.abs(np.diff(np.sign(np.sin(wrapped)))) > 0)[0]:
