@@ -731,15 +731,7 @@ def _prepare_sampled(plant, controller, reference, dt, x0, u_limit, disturbance,
     x0 = np.zeros(n_x, dtype) if x0 is None else jnp.asarray(x0, dtype=dtype)
     check_shape("x0", x0, (n_x,))
     u_limit_arr = _as_limit(u_limit, plant.n_inputs, dtype)
-    b_w = None
-    n_q = 1 + plant.n_modes
-    if disturbance is not None:
-        check_numeric("disturbance", disturbance)
-        w = jnp.asarray(disturbance, dtype=dtype)
-        check_shape("disturbance", w, (n_q,))
-        if is_concrete(w) and not np.all(np.isfinite(np.asarray(w))):
-            raise ValueError(f"disturbance must be finite [N m on theta, N on each a_i], got {fmt(w)}")
-        b_w = jnp.concatenate([jnp.zeros(n_q, dtype), jnp.linalg.solve(plant.M, w), jnp.zeros(n_x - 2 * n_q, dtype)])
+    b_w = _disturbance_force(plant, disturbance, dtype)
     if noise is not None:
         check_shape("noise.std", noise.std, (2 * n_c,))
         _check_std(noise.std)
@@ -979,6 +971,23 @@ def _recorder(t_final: Any, dt: Any, record: Any, save_every: Any, unroll: Any) 
     return n_steps, record
 
 
+def _disturbance_force(plant: Model, disturbance: Any, dtype: Any) -> Any:
+    """b_w = [0; M^-1 w] of a constant generalised force w on q = [theta, a_i] (checked; None for none),
+    padded with a 0 for a motor's current (``jaxflex.with_motor``)."""
+    if disturbance is None:
+        return None
+    n_q, n_x = 1 + plant.n_modes, plant.n_states
+    check_numeric("disturbance", disturbance)
+    w = jnp.asarray(disturbance, dtype=dtype)
+    check_shape("disturbance", w, (n_q,))
+    if is_concrete(w) and not np.all(np.isfinite(np.asarray(w))):
+        raise ValueError(f"disturbance must be finite [N m on theta, N on each a_i], shape ({n_q},), got {fmt(w)}")
+    parts = [jnp.zeros(n_q, dtype), jnp.linalg.solve(plant.M, w)]
+    if n_x > 2 * n_q:
+        parts.append(jnp.zeros(n_x - 2 * n_q, dtype))
+    return jnp.concatenate(parts)
+
+
 def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise, step: bool = True) -> tuple:
     """``simulate``'s checks of its inputs; the positional arguments of the loop (``_run``)."""
     if not isinstance(plant, Model):
@@ -1001,16 +1010,7 @@ def _prepare(plant, controller, reference, dt, x0, u_limit, disturbance, noise, 
     check_shape("x0", x0, (n_x,))
     u_limit_given = u_limit  # as given (None or concrete), for the step-size check inside an outer trace
     u_limit = _as_limit(u_limit, n_in, dtype)
-    b_w = None
-    if disturbance is not None:
-        check_numeric("disturbance", disturbance)
-        w = jnp.asarray(disturbance, dtype=dtype)
-        check_shape("disturbance", w, (n_x // 2,))
-        if is_concrete(w) and not np.all(np.isfinite(np.asarray(w))):
-            raise ValueError(
-                f"disturbance must be finite [N m on theta, N on each a_i], shape ({n_x // 2},), got {fmt(w)}"
-            )
-        b_w = jnp.concatenate([jnp.zeros(n_x // 2, dtype), jnp.linalg.solve(plant.M, w)])
+    b_w = _disturbance_force(plant, disturbance, dtype)
     if noise is not None:
         check_shape("noise.std", noise.std, (n_x,))
         _check_std(noise.std)

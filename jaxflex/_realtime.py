@@ -31,6 +31,7 @@ controller's linearisation (its state and its measurement) and the d held comman
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -41,7 +42,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
-from ._recorders import Recorder, RunningMetrics, Store
+from ._recorders import Store
 from ._sensors import Sensors
 from ._trajectory import Trajectory
 from ._validation import tracing
@@ -351,16 +352,8 @@ def sampled_spectral_radius(plant: Model, controller: Any, implementation: Sampl
     """max |eig| of ``sampled_loop_matrix``: the linearised sampled loop is stable when it is < 1."""
     if design_modes is None:
         design_modes = _default_design_modes(plant, controller, reference)
-    with jax.ensure_compile_time_eval() if tracing() else _null():
+    with jax.ensure_compile_time_eval() if tracing() else contextlib.nullcontext():
         return float(np.asarray(_radius(plant, controller, implementation, int(design_modes))))
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 def check_sampled_stability(plant: Model, controller: Any, implementation: Sampled, design_modes: int) -> None:
@@ -552,5 +545,3 @@ def run_sampled(plant, controller, reference, x0, u_limit, dt, b_w, noise, imple
 
 
 _run_sampled_jit = jax.jit(run_sampled, static_argnames=("n_steps", "n_sub", "record", "design_modes", "unroll"))
-
-__all__ = ["CONTINUOUS", "Continuous", "Recorder", "RunningMetrics", "Sampled", "Store"]

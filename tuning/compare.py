@@ -42,12 +42,14 @@ ROWS = tuple((s, r) for s in STRUCTURES for r in REFERENCES)
 def _row_problem(structure: str, reference: str, t_final: float | None, model: Any = None, *,
                  sampled: bool = False, params: Any = None):  # fmt: skip
     """A row's job: a slew row in the real-time loop when ``sampled`` (the paper's job stays continuous)."""
+    import jaxflex as jf
+
     paper = is_paper_job(structure, reference)
     overrides = {} if t_final is None or paper else {"t_final": t_final}
     if sampled and not paper:
         problem = slew_problem(structure, reference, model=model, params=params, realtime=True, **overrides)
         fastest = float(np.max(np.abs(np.linalg.eigvals(np.asarray(problem.truth.A, dtype=float)))))
-        if problem.dt * fastest > 0.999 * 2.78:  # a step row's dt = 1 ms: RK4 cannot hold the truth modes
+        if problem.dt * fastest > jf.RK4_STABILITY_LIMIT:  # a step row's dt = 1 ms: RK4 cannot hold the truth modes
             impl = problem.implementation.replace(integrator="exact")
             problem = problem.replace(implementation=impl)
         return problem
