@@ -11,9 +11,12 @@ exit with code 2, before any long computation.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
+import signal
 import sys
+import threading
 
 import numpy as np
 
@@ -180,12 +183,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what ``kill``, ``timeout``, systemd and Slurm send), raised where the program runs.
+
+    A subclass of ``KeyboardInterrupt``, so every command ends on it as on Ctrl-C: a tune writes its
+    final checkpoint, a Monte Carlo keeps the batches done. The program then exits with 143 (128 + 15).
+    """
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush of a closed pipe stays silent."""
+    import os
+
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         out = getattr(args, "out", None)
         if out is not None:  # every command's output folder, checked before any computation
@@ -196,22 +223,38 @@ def main(argv: list[str] | None = None) -> int:
             from jaxflex import _compile_cache
 
             _compile_cache.enable()  # compiled programs on disk for the next run (README, "Speed on the CPU")
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # a full disk or a closed pipe is reported here, not by the interpreter's exit
+        return rc
     except ValueError as exc:  # bad input: one clear line, no traceback
         print(f"jaxflex {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # the command wrote what it keeps (tune: its checkpoint) on the way out
-        print(f"jaxflex {args.command}: interrupted", file=sys.stderr)
+    except BrokenPipeError:  # `jaxflex model --json | head`: the reader has gone; end quietly, the Unix way
+        _quiet_stdout()
+        return 141  # 128 + SIGPIPE
+    except OSError as exc:  # a file that cannot be written or read (a full disk, /dev/full, a name too long)
+        where = exc.filename if exc.filename else "standard output"
+        print(f"jaxflex {args.command}: error: {where}: {exc.strerror or exc}", file=sys.stderr)
+        _quiet_stdout()
+        return 1
+    except KeyboardInterrupt as exc:  # the command wrote what it keeps (tune: its checkpoint) on the way out
+        terminated = isinstance(exc, Terminated)
+        rc = 143 if terminated else 130
+        print(f"jaxflex {args.command}: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr)
         if argv is None:
             # Run as the program (console script, python -m): leave at once. A Ctrl-C that lands
             # while XLA compiles returns here with the compilation still running on its own
             # thread, and tearing the interpreter down under it segfaults (exit 139).
             import os
 
-            sys.stdout.flush()
+            with contextlib.suppress(OSError, ValueError):
+                sys.stdout.flush()
             sys.stderr.flush()
-            os._exit(130)
-        return 130
+            os._exit(rc)
+        return rc
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
