@@ -215,15 +215,18 @@ def main(argv: list[str] | None = None) -> int:
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         out = getattr(args, "out", None)
+        hold = contextlib.nullcontext()
         if out is not None:  # every command's output folder, checked before any computation
-            from jaxflex.io import check_output_dir
+            from jaxflex.io import check_output_dir, lock_output_dir
 
             check_output_dir(out)
+            hold = lock_output_dir(out)  # one run at a time writes into it (a second is refused, exit 2)
         if argv is None and args.command not in UNCACHED_COMMANDS:
             from jaxflex import _compile_cache
 
             _compile_cache.enable()  # compiled programs on disk for the next run (README, "Speed on the CPU")
-        rc = int(args.func(args) or 0)
+        with hold:
+            rc = int(args.func(args) or 0)
         sys.stdout.flush()  # a full disk or a closed pipe is reported here, not by the interpreter's exit
         return rc
     except ValueError as exc:  # bad input: one clear line, no traceback

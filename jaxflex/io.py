@@ -162,3 +162,79 @@ class Progress:
         if self.tty and self.count < self.total:
             self.stream.write("\n")
             self.stream.flush()
+
+
+#: The lock file of an output folder in use (``lock_output_dir``).
+LOCK_NAME = ".jaxflex.lock"
+
+
+@contextlib.contextmanager
+def lock_output_dir(path: str | os.PathLike, option: str = "--out") -> Iterator[pathlib.Path]:
+    """Hold the output folder ``path`` for one run: a second run into it is refused while this one runs.
+
+    The folder (made if missing) gets a lock file ``.jaxflex.lock`` holding this process's id, locked
+    with ``fcntl.flock`` (exclusive, non-blocking). The kernel releases the lock when its process
+    ends, however it ends, so the file of a killed run never blocks the next one. On leaving, the
+    lock file is removed, and so are the folders made here if the run left them empty.
+
+    Raises:
+        ValueError: another process holds the folder (the message names the folder, ``option`` and,
+            where the file says, the other process's id).
+    """
+    path = pathlib.Path(path)
+    made = []  # the folders made here, deepest first
+    probe = path
+    while not probe.exists() and probe.parent != probe:
+        made.append(probe)
+        probe = probe.parent
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): no lock
+        fcntl = None
+    lock = path / LOCK_NAME
+    fd = None
+    try:
+        while fcntl is not None:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | getattr(os, "O_NOFOLLOW", 0), 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                try:
+                    holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+                except OSError:
+                    holder = ""
+                os.close(fd)
+                fd = None  # (the other run's lock file stays)
+                who = f" (pid {holder})" if holder.isdigit() else ""
+                raise ValueError(
+                    f"{option} {path} is in use by another jaxflex run{who}: wait for it to end, or give another "
+                    f"{option}"
+                ) from None
+            except OSError:  # a file system without flock (some network ones): run without the lock
+                os.close(fd)
+                fd = None
+                break
+            # A run that ended meanwhile removed the file it had locked: hold the one at the path.
+            try:
+                here = os.stat(lock, follow_symlinks=False)
+                mine = os.fstat(fd)
+                if (here.st_dev, here.st_ino) == (mine.st_dev, mine.st_ino):
+                    os.ftruncate(fd, 0)
+                    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                    break
+            except FileNotFoundError:
+                pass
+            os.close(fd)
+            fd = None
+        yield path
+    finally:
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(lock)
+            os.close(fd)
+        for folder in made:  # deepest first; stops at the first that holds anything
+            try:
+                folder.rmdir()
+            except OSError:
+                break

@@ -100,7 +100,7 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
         assert p.returncode == 130, (p.returncode, err[-2000:])
         assert err.rstrip().endswith("jaxflex tune: interrupted")
         ckpt = json.loads((tmp_path / f"run{i}" / "checkpoint.json").read_text())
-        assert ckpt["format"] == "jaxflex-tune-checkpoint/1"
+        assert ckpt["format"] == "jaxflex-tune-checkpoint/2"
 
 
 # --- settings that were ignored or misleading ---------------------------------------------------
@@ -239,7 +239,7 @@ def test_a_damaged_checkpoint_is_named_with_the_fix(capsys, tune_dir, tmp_path, 
     assert rc == 2, err
     line = err.strip().splitlines()[-1]
     assert line.startswith(f"jaxflex tune: error: {path} ") and "Traceback" not in err
-    assert line.endswith("delete it, or run without --resume to start afresh")
+    assert line.endswith("delete it, or start afresh with --overwrite (tuning.tune: overwrite=True)")
     import re
 
     assert re.search(message, line), line

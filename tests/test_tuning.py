@@ -338,9 +338,12 @@ def test_resume_continues_from_checkpoint(problem, tmp_path):
         tuning.tune(problem, iterations=5, checkpoint_path=ckpt, checkpoint_every=100, callback=interrupt,
                     progress=False)  # fmt: skip
     saved = json.loads(ckpt.read_text())
-    assert saved["iteration"] == 3 and len(saved["history"]) == 3
+    assert saved["iteration"] == 3 and saved["history"]["records"] == 3
     assert {"format", "fingerprint", "best", "theta", "opt_state", "prev", "step_scale", "n_simulations",
             "n_rejected", "wall_time_s", "history"} <= set(saved)  # fmt: skip
+    # The history is appended beside it, one JSON line per record.
+    lines = (tmp_path / "checkpoint.history.jsonl").read_text().splitlines()
+    assert [json.loads(line)["index"] for line in lines] == [0, 1, 2]
     resumed = tuning.tune(problem, iterations=5, checkpoint_path=ckpt, resume=True, progress=False)
     assert [h["iteration"] for h in resumed.history] == list(range(5))
     np.testing.assert_allclose([h["cost"] for h in resumed.history], [h["cost"] for h in full.history], rtol=1e-10)

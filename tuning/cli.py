@@ -218,10 +218,25 @@ _DIFFERENTIATED = {"forward": "forward sensitivities", "reverse": "reverse pass"
 
 
 def _run_tune(args: argparse.Namespace) -> int:
+    import sys
+
     t0 = time.perf_counter()
     _check_robust_args(args)
+    if args.resume and args.overwrite:
+        raise ValueError("--resume continues the checkpoint in --out, --overwrite replaces it: give one of them")
+    if not args.resume and not args.overwrite:  # a fresh run never replaces an earlier run's work unasked
+        from .checkpoint import describe
+
+        for name in ("checkpoint.json", "checkpoint_nominal.json"):
+            path = pathlib.Path(args.out) / name
+            if path.exists() or path.is_symlink():
+                raise ValueError(
+                    f"--out {path.parent} holds the checkpoint of an earlier tune ({name}, {describe(path)}): "
+                    "give --resume to continue it, or --overwrite to start afresh and replace it"
+                )
     cfg = load_config(args.config)
     kwargs = tuner_kwargs(cfg)
+    kwargs["overwrite"] = args.overwrite
     if args.iterations is not None:
         kwargs["iterations"] = args.iterations
     if args.optimizer is not None:
@@ -276,8 +291,17 @@ def _run_tune(args: argparse.Namespace) -> int:
     )
     print(f"jaxflex tune: {describe_loop(problem)}")
     t_setup = time.perf_counter() - t0
-    result = tune(problem, checkpoint_path=out / "checkpoint.json", resume=args.resume, progress=not args.quiet,
-                  **kwargs)  # fmt: skip
+    try:
+        result = tune(problem, checkpoint_path=out / "checkpoint.json", resume=args.resume, progress=not args.quiet,
+                      **kwargs)  # fmt: skip
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the tuner has written its checkpoint
+        if getattr(exc, "tune_checkpoint", None) is not None:
+            print(
+                f"jaxflex tune: checkpoint at iteration {exc.tune_iteration} of {kwargs['iterations']} written to "
+                f"{exc.tune_checkpoint}; continue with the same command and --resume",
+                file=sys.stderr,
+            )
+        raise
     t_after = time.perf_counter()
     s = result.summary
     # "paper gains" only where they are: the paper's job started from no [initial] of its own.
@@ -299,8 +323,6 @@ def _run_tune(args: argparse.Namespace) -> int:
         start: (result.initial_controller, result.initial_reference),
         "tuned": (result.controller, result.reference),
     }
-    plot_response(problem, columns, out / "response.png")
-    plot_history(result.history, out / "cost_history.png", problem.limits)
     u_limit = problem.limits if problem.saturate else None
     write_controller(out / "controller.json", problem, result.controller, result.reference, rig=cfg["rig"])
     if problem.sampled:
@@ -333,11 +355,30 @@ def _run_tune(args: argparse.Namespace) -> int:
             "outputs": time.perf_counter() - t_after,
         },
     }
+    jf.io.atomic_write_json(out / "summary.json", summary)  # before the plots: a plot that fails loses nothing
+    written = ["summary.json", "controller.json", "history.json"]
+    plots = {
+        "response.png": lambda path: plot_response(problem, columns, path),
+        "cost_history.png": lambda path: plot_history(result.history, path, problem.limits),
+    }
+    for name, draw in plots.items():
+        try:
+            draw(out / name)
+            written.append(name)
+        except Exception as exc:  # the numbers are written; a figure that cannot be drawn is a warning
+            print(f"jaxflex tune: warning: could not draw {out / name} ({type(exc).__name__}: {exc})", file=sys.stderr)
+    summary["wall_time_s"] = t_setup + s["wall_time_s"] + (time.perf_counter() - t_after)
+    summary["timing_s"]["outputs"] = time.perf_counter() - t_after
     jf.io.atomic_write_json(out / "summary.json", summary)
-    print(
-        f"wrote {out}/summary.json, controller.json, history.json, response.png, cost_history.png "
-        f"({summary['wall_time_s']:.1f} s)"
-    )
+    print(f"wrote {out}/{', '.join(written)} ({summary['wall_time_s']:.1f} s)")
+    if result.stopped != "iterations":  # an early stop is no finished run: say why, exit 3
+        print(
+            f"jaxflex tune: stopped early at iteration {s['iterations']} of {kwargs['iterations']}: "
+            f"{kwargs['max_retries'] + 1} steps in a row were rejected (a non-finite cost or gradient; "
+            f"tuner.max_retries = {kwargs['max_retries']}); the outputs hold the best point so far (exit 3)",
+            file=sys.stderr,
+        )
+        return 3
     return 0
 
 
@@ -639,11 +680,21 @@ def _write_raw(res, out: pathlib.Path, fmt: str) -> None:
 def register(subparsers) -> None:
     """Add the ``tune`` and ``sweep`` subcommands."""
     p = subparsers.add_parser(
-        "tune", help="tune a controller and its slew within the voltage limits (the main job: collocated, quintic)"
+        "tune",
+        help="tune a controller and its slew within the voltage limits (the main job: collocated, quintic)",
+        epilog="exit status: 0 done; 2 bad input, a refused checkpoint, or --out in use by another run; 3 stopped "
+        "early (tuner.max_retries + 1 steps in a row rejected for a non-finite cost or gradient: the outputs hold the "
+        "best point so far); 130 Ctrl-C and 143 SIGTERM (the checkpoint is written: continue with --resume)",
     )
     p.add_argument("--config", help="TOML file (see tuning/config.py); default: the 45 deg slew job")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start afresh over the checkpoint in OUT, replacing it (without --resume or --overwrite a tune refuses "
+        "a folder that holds one)",
+    )
     p.add_argument(
         "--controller",
         choices=STRUCTURES,

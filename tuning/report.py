@@ -141,20 +141,39 @@ def plot_trajectory(
     plt.close(fig)
 
 
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _plottable(history: Any, n_inputs: int) -> list[dict]:
+    """The records of ``history`` that can be drawn: objects with a numeric iteration, a finite
+    positive cost and one finite peak voltage per input (anything else, a string included, is left out)."""
+    out = []
+    for h in history if hasattr(history, "__iter__") and not isinstance(history, (str, bytes, dict)) else ():
+        if not isinstance(h, dict) or not _number(h.get("iteration")) or not _number(h.get("cost")):
+            continue
+        v = h.get("peak_voltage_V")
+        if h["cost"] > 0 and isinstance(v, (list, tuple)) and len(v) == n_inputs and all(_number(x) for x in v):
+            out.append(h)
+    return out
+
+
 def plot_history(history: list[dict], path: str | pathlib.Path, limits: Any) -> None:
-    """Cost and peak voltage / limit per iteration."""
+    """Cost and peak voltage / limit per iteration (records that cannot be drawn are left out)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
+    limits = np.asarray(limits, dtype=float).ravel()
+    history = _plottable(history, limits.size)
     it = [h["iteration"] for h in history]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
     a1.semilogy(it, [h["cost"] for h in history])
     a1.set_xlabel("iteration")
     a1.set_ylabel("cost")
     a1.set_title("cost")
-    ratio = np.asarray([h["peak_voltage_V"] for h in history]) / np.asarray(limits, dtype=float)
+    ratio = np.asarray([h["peak_voltage_V"] for h in history], dtype=float).reshape(-1, limits.size) / limits
     for i in range(ratio.shape[1]):
         a2.semilogy(it, ratio[:, i], label="motor" if i == 0 else f"PZT {i}")
     a2.axhline(1.0, color="r", ls="--", lw=0.8)

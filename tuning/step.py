@@ -11,14 +11,16 @@ incremented inside the traced function), which is the number of compilations.
 finite is not applied (the state goes back to the previous point with half the step
 scale, and the rejection is counted); an accepted one appends a history record (the old
 ``history.json`` format), doubles a reduced scale back towards 1 and keeps the best point
-(feasible first, then lowest cost).
+(feasible first, then lowest cost). The records live in a ``History``: an immutable sequence
+shared between the states of a run, which appends a record or replaces its last one in constant
+time, so that a step costs the same at iteration 10 and at iteration 100 000.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import jax
@@ -172,6 +174,76 @@ class Stepper:
         return self._jit(theta, opt_state, np.float64(scale), self.plants)
 
 
+class History(Sequence):
+    """The history records of a run: an immutable sequence whose ``append`` and ``replace_last``
+    return a new ``History`` in constant time (a linked list: a state and the states after it share
+    their common records), so that a step's bookkeeping does not grow with the run.
+
+    ``History(records)`` holds a copy of any sequence of records; it equals any sequence with the
+    same records (a tuple or a list). ``tail(n)`` gives the last ``n`` records in O(n); indexing
+    the last record is O(1), other indices and iteration are O(len) (a cached tuple).
+    """
+
+    __slots__ = ("_cache", "_len", "_node")
+
+    def __init__(self, records: Sequence = ()):
+        node = None
+        for rec in records:
+            node = (rec, node)
+        self._node, self._len, self._cache = node, len(records), None
+
+    @classmethod
+    def _make(cls, node: tuple | None, n: int) -> History:
+        h = cls.__new__(cls)
+        h._node, h._len, h._cache = node, n, None
+        return h
+
+    def append(self, rec: dict) -> History:
+        """This history with ``rec`` after its last record."""
+        return History._make((rec, self._node), self._len + 1)
+
+    def replace_last(self, rec: dict) -> History:
+        """This history with its last record replaced by ``rec``."""
+        if self._node is None:
+            raise IndexError("replace_last of an empty history")
+        return History._make((rec, self._node[1]), self._len)
+
+    def tail(self, n: int) -> list:
+        """The last ``n`` records (all of them if fewer), oldest first."""
+        out, node = [], self._node
+        for _ in range(min(n, self._len)):
+            out.append(node[0])
+            node = node[1]
+        out.reverse()
+        return out
+
+    def _tuple(self) -> tuple:
+        if self._cache is None:
+            self._cache = tuple(self.tail(self._len))
+        return self._cache
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __getitem__(self, i: Any) -> Any:
+        if isinstance(i, (int, np.integer)) and self._node is not None and int(i) in (-1, self._len - 1):
+            return self._node[0]
+        return self._tuple()[i]
+
+    def __iter__(self) -> Iterator:
+        return iter(self._tuple())
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sequence) or isinstance(other, (str, bytes)):
+            return NotImplemented
+        return len(other) == self._len and tuple(other) == self._tuple()
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        return f"History({list(self._tuple())!r})"
+
+
 @dataclasses.dataclass(frozen=True)
 class TunerState:
     """Everything a tuning run carries from one step to the next (and a checkpoint holds).
@@ -186,7 +258,8 @@ class TunerState:
         retries: consecutive rejections.
         redo: the next accepted step re-evaluates the last recorded point (after a rejection).
         best, best_theta: the history record and θ of the best point so far.
-        history: one record per iteration (``history.json``'s format).
+        history: one record per iteration (``history.json``'s format), a ``History`` (any
+            sequence given is copied into one).
         wall_time_s: wall time of earlier sessions of a resumed run [s].
     """
 
@@ -201,8 +274,12 @@ class TunerState:
     redo: bool = False
     best: dict | None = None
     best_theta: jax.Array | None = None
-    history: tuple[dict, ...] = ()
+    history: History = dataclasses.field(default_factory=History)
     wall_time_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.history, History):
+            object.__setattr__(self, "history", History(self.history))
 
     def replace(self, **changes: Any) -> TunerState:
         return dataclasses.replace(self, **changes)
@@ -292,16 +369,16 @@ def advance(
         theta, opt_state = state.prev
         return state.replace(theta=theta, opt_state=opt_state, step_scale=0.5 * state.step_scale, redo=True), None, None
     rec = record(out, space, state.iteration, state.step_scale, n_sims)
-    history, iteration, scale, retries = list(state.history), state.iteration, state.step_scale, state.retries
+    history, iteration, scale, retries = state.history, state.iteration, state.step_scale, state.retries
     if state.redo:
         # Same point as the last record, now stepped with a smaller scale; the rejection
         # count and the reduced scale stand until a new point passes.
         rec["iteration"] = history[-1]["iteration"]
         rec["retried"] = True
-        history[-1] = rec
+        history = history.replace_last(rec)
         iteration -= 1
     else:
-        history.append(rec)
+        history = history.append(rec)
         retries = 0
         if len(history) > 1:
             scale = min(1.0, 2.0 * scale)
@@ -318,6 +395,6 @@ def advance(
         redo=False,
         best=best,
         best_theta=best_theta,
-        history=tuple(history),
+        history=history,
     )
     return new, rec, None

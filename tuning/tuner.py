@@ -7,15 +7,17 @@ exponentially decaying step) or optax L-BFGS (zoom line search). The pieces, the
 
 * ``tuning.step``: ``TunerState``, the ``Stepper`` (``init`` and the jitted step: value and
   gradient, finiteness check, update, clip) and ``advance`` (accept or reject a step);
-* ``tuning.checkpoint``: the state as JSON, written atomically, with a fingerprint;
+* ``tuning.checkpoint``: the state as JSON, written atomically, with a fingerprint, and the
+  history appended beside it (a checkpoint costs the same at any iteration);
 * this module: the driver (validation, progress bar, retries, callback, Ctrl-C) and the
   re-simulated summary.
 
 A step whose cost or gradient is not finite is not applied: the tuner goes back to the
 previous point and retries with half the step, and counts the rejection. The best point
 so far (feasible first, then lowest cost) is checkpointed every ``checkpoint_every``
-iterations and on Ctrl-C; a run with ``resume=True`` continues from that file, optimiser
-state included.
+iterations and on Ctrl-C or SIGTERM (``KeyboardInterrupt``); a run with ``resume=True``
+continues from that file, optimiser state included. A fresh run refuses to replace a
+checkpoint unless ``overwrite=True``.
 
 For robust tuning pass ``plants``: a ``jf.Model`` with a leading batch axis (for example
 ``tuning.build_plants(tuning.sample(key, n).params)``). The cost is then the risk measure
@@ -39,7 +41,7 @@ import numpy as np
 
 import jaxflex as jf
 
-from .checkpoint import Checkpointer, fingerprint
+from .checkpoint import Checkpointer, describe, fingerprint_data, hash_data
 from .cost import RISKS, Evaluation, evaluate
 from .gradient import check_gradient
 from .problem import TuningProblem
@@ -201,7 +203,7 @@ def _structure_job(problem: TuningProblem) -> bool:
 
 def _check_settings(
     iterations, learning_rate, lr_decay, risk, cvar_alpha, chunk_size, plants, evaluate_fn, checkpoint_every,
-    resume, checkpoint_path, optimizer, max_retries, gradient="auto",
+    resume, checkpoint_path, optimizer, max_retries, gradient="auto", overwrite=False,
 ) -> None:  # fmt: skip
     if not isinstance(iterations, (int, np.integer)) or isinstance(iterations, bool) or iterations < 0:
         raise ValueError(f"tuner.iterations must be a non-negative integer, got {iterations!r}")
@@ -225,8 +227,12 @@ def _check_settings(
         raise ValueError(f'risk={risk!r} aggregates over a batch of plants: pass plants= (or keep risk="mean")')
     if not isinstance(checkpoint_every, (int, np.integer)) or checkpoint_every < 1:
         raise ValueError(f"tuner.checkpoint_every must be a positive integer, got {checkpoint_every!r}")
+    if not isinstance(resume, bool) or not isinstance(overwrite, bool):
+        raise ValueError(f"resume and overwrite must be True or False, got {resume!r} and {overwrite!r}")
     if resume and checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
+    if resume and overwrite:
+        raise ValueError("resume=True continues the checkpoint, overwrite=True replaces it: give one of them")
     check_gradient(gradient)
 
 
@@ -238,6 +244,15 @@ def _progress_text(rec: dict) -> str:
         sl = rec["slew_time_s"]
         text += f"  slew {'-' if sl is None else f'{sl:.3f}'} s"
     return text
+
+
+def _refuse_existing(path: pathlib.Path) -> None:
+    """A fresh run would replace the checkpoint at ``path``: refuse, naming the folder and the fix."""
+    if path.exists() or path.is_symlink():
+        raise ValueError(
+            f"{path.parent} holds the checkpoint of an earlier tuning run ({path.name}, {describe(path)}): "
+            "resume=True continues it, overwrite=True replaces it"
+        )
 
 
 def _run(
@@ -253,7 +268,12 @@ def _run(
     t_start: float,
     timing: dict,
 ) -> tuple[TunerState, str]:
-    """Step until ``iterations`` accepted steps or too many rejections; checkpoint on the way and on Ctrl-C."""
+    """Step until ``iterations`` accepted steps or too many rejections; checkpoint on the way and on Ctrl-C.
+
+    A ``KeyboardInterrupt`` (Ctrl-C, or SIGTERM as ``jaxflex.cli.Terminated``) is raised again after the
+    checkpoint is written, with ``tune_iteration`` (the iterations it holds) and ``tune_checkpoint``
+    (its path, or None) set on it.
+    """
 
     def save(st: TunerState) -> None:
         if checkpointer is not None:
@@ -288,8 +308,10 @@ def _run(
                 bar.update(1, _progress_text(rec))
             if state.iteration % checkpoint_every == 0:
                 save(state)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         save(state)
+        exc.tune_iteration = state.iteration
+        exc.tune_checkpoint = None if checkpointer is None else checkpointer.path
         if bar is not None:
             bar.close()
         raise
@@ -315,6 +337,7 @@ def tune(
     checkpoint_path: str | pathlib.Path | None = None,
     checkpoint_every: int = 10,
     resume: bool = False,
+    overwrite: bool = False,
     max_retries: int = 8,
     progress: bool = True,
     callback: Callable[[dict], None] | None = None,
@@ -345,9 +368,13 @@ def tune(
             (``tuning.cost.aggregate_plants``); ``cvar_alpha`` the CVaR level in [0, 1).
         chunk_size: plants per checkpointed chunk of the robust cost (memory ~ chunk_size
             trajectories in the reverse pass; the result does not depend on it).
-        checkpoint_path: JSON file for the state and the best point (None: none).
+        checkpoint_path: JSON file for the state and the best point (None: none); the history
+            is appended to ``tuning.checkpoint.history_path(checkpoint_path)`` beside it.
         checkpoint_every: write the checkpoint every this many iterations (and on Ctrl-C).
-        resume: continue from ``checkpoint_path`` (it must exist and match these settings).
+        resume: continue from ``checkpoint_path`` (it must exist and match these settings, and
+            hold no more than ``iterations`` iterations).
+        overwrite: start afresh over a checkpoint at ``checkpoint_path`` (without it, and
+            without ``resume``, a run refuses to replace one).
         max_retries: consecutive halvings of a rejected step before the tuner gives up.
         progress: draw a progress bar on stderr (``jf.io.Progress``).
         callback: called with each iteration's history record (may raise KeyboardInterrupt).
@@ -366,16 +393,21 @@ def tune(
 
     Raises:
         ValueError: a setting out of range (named), a start beyond RK4's step-size limit
-            (``jf.check_step_size``), a non-finite cost at the start, or a checkpoint that
-            does not match the problem.
-        KeyboardInterrupt: after writing the checkpoint.
+            (``jf.check_step_size``), a non-finite cost at the start, a checkpoint that does not
+            match the problem (the settings that differ named), a damaged one (the field
+            named), one of more than ``iterations`` iterations, or a fresh run over a checkpoint
+            without ``overwrite=True``.
+        KeyboardInterrupt: after writing the checkpoint (``tune_iteration`` and ``tune_checkpoint``
+            set on it).
     """
     t_start = time.perf_counter()
     problem.validate()
     _check_settings(
         iterations, learning_rate, lr_decay, risk, cvar_alpha, chunk_size, plants, evaluate_fn, checkpoint_every,
-        resume, checkpoint_path, optimizer, max_retries, gradient,
+        resume, checkpoint_path, optimizer, max_retries, gradient, overwrite,
     )  # fmt: skip
+    if checkpoint_path is not None and not resume and not overwrite:
+        _refuse_existing(pathlib.Path(checkpoint_path))
     smc = {"free_lam": free_lam, "free_k": free_k, "tune_eps": tune_eps, "lam_bounds": lam_bounds, "k_span": k_span}
     space = _resolve_space(problem, space, smc)
     if space.n_params == 0:
@@ -390,10 +422,16 @@ def tune(
     settings["cvar_alpha"] = cvar_alpha
     checkpointer = None
     if checkpoint_path is not None:
-        checkpointer = Checkpointer(pathlib.Path(checkpoint_path), fingerprint(problem, space, settings, plants))
+        data = fingerprint_data(problem, space, settings, plants)
+        checkpointer = Checkpointer(pathlib.Path(checkpoint_path), hash_data(data, plants), data, int(iterations))
     state = init_state(stepper)
     if resume:
         state = checkpointer.read(state)
+        if state.iteration > iterations:
+            raise ValueError(
+                f"iterations = {iterations} is below the {state.iteration} iterations of the checkpoint "
+                f"{checkpointer.path}: give at least {state.iteration} to resume it (jaxflex tune: --iterations)"
+            )
     timing: dict = {}
     state, stopped = _run(
         stepper, state, iterations=iterations, max_retries=max_retries, checkpointer=checkpointer,
