@@ -49,6 +49,7 @@ from ._metrics import peak_voltage as peak_voltage
 from ._metrics import reaching_time as reaching_time
 from ._metrics import settle_time as settle_time
 from ._metrics import slew as slew
+from ._metrics import slew_target as slew_target
 from ._metrics import slew_time as slew_time
 from ._metrics import tip_deflection as tip_deflection
 from ._metrics import trajectory_metrics as trajectory_metrics
@@ -168,6 +169,7 @@ __all__ = [
     "simulate_batch",
     "simulate_jvp",
     "slew",
+    "slew_target",
     "slew_time",
     "sliding_surface",
     "switch",

@@ -10,9 +10,9 @@ pass criteria, shared by the tuning cost (its smooth pass margin) and Monte Carl
 pass/fail count).
 
 The joint error is measured against the reference, e(t) = y_1(t) - r_1(t), and the
-settling band is ``tol`` times the slew |r_1(T) - y_1(0)| (the joint move asked for).
+settling band is ``tol`` times the slew |r_1(inf) - y_1(0)| (the joint move asked for).
 The tip deflection is w(L, t) = sum_i phi_i(L) a_i(t), the sum of the modal outputs; the
-slew is done once the joint is inside the band about its final target r_1(T) (not the
+slew is done once the joint is inside the band about its final target r_1(inf) (not the
 moving reference: a slew is done when the link has arrived) and |w(L)| <= ``tip_tol_m``
 (0.1 mm by default) from then on; the slew time is the last time either condition fails.
 """
@@ -46,7 +46,7 @@ class Metrics:
         max_modal_tip_m: max_t |phi_i(L) a_i(t)|, the peak modal contributions to the tip
             [m], shape (n_modes,).
         slew_time_s: last time [s] the joint is outside the settling band about its final
-            target r_1(T) or the tip
+            target r_1(inf) (``jaxflex.references.final_value``) or the tip
             deflection |w(L)| = |sum_i phi_i(L) a_i| exceeds the tip band (0: never; ``inf``:
             the slew is not done at the horizon).
         max_tip_m: max_t |w(L, t)|, the peak tip deflection [m].
@@ -114,10 +114,16 @@ def final_error(traj: Trajectory) -> jax.Array:
     return traj.y[..., -1, :] - traj.r[..., -1, :]
 
 
+def slew_target(traj: Trajectory) -> jax.Array:
+    """r(inf) per output [m]: where the reference comes to rest (``Trajectory.r_final``; a hand-built
+    trajectory without it: the reference at the last sample)."""
+    return traj.r[..., -1, :] if traj.r_final is None else traj.r_final
+
+
 @_compiled_outside_trace
 def slew(traj: Trajectory) -> jax.Array:
-    """The joint move asked for, r_1(T) - y_1(0) [m of tip arc]."""
-    return traj.r[..., -1, 0] - traj.y[..., 0, 0]
+    """The joint move asked for, r_1(inf) - y_1(0) [m of tip arc]."""
+    return slew_target(traj)[..., 0] - traj.y[..., 0, 0]
 
 
 @_compiled_outside_trace
@@ -151,8 +157,8 @@ def _last_time(t: jax.Array, outside: jax.Array) -> jax.Array:
 @_compiled_outside_trace
 def slew_time(traj: Trajectory, tol: float = 0.01, tip_tol_m: float = 1e-4) -> jax.Array:
     """Slew time [s]: last time the joint is outside ``tol`` of the slew about its final target
-    r_1(T), or |w(L)| > ``tip_tol_m``."""
-    outside = ~(jnp.abs(traj.y[:, 0] - traj.r[-1, 0]) <= tol * jnp.abs(slew(traj)))  # NaN: outside
+    r_1(inf), or |w(L)| > ``tip_tol_m`` (``inf``: not done within the horizon)."""
+    outside = ~(jnp.abs(traj.y[:, 0] - slew_target(traj)[0]) <= tol * jnp.abs(slew(traj)))  # NaN: outside
     outside |= ~(jnp.abs(tip_deflection(traj)) <= tip_tol_m)
     return _last_time(traj.t, outside)
 

@@ -47,7 +47,7 @@ from ._sensors import Sensors
 from ._trajectory import Trajectory
 from ._validation import tracing
 from .plant import Model
-from .references import Reference, Setpoint
+from .references import Reference, Setpoint, final_value
 
 INTEGRATORS = ("rk4", "exact")
 
@@ -409,6 +409,10 @@ class _Padded(Reference):
     base: Any
     n_extra: int = dataclasses.field(metadata=dict(static=True))
 
+    @property
+    def end_time(self) -> Any:
+        return self.base.end_time
+
     def __call__(self, t):
         r = self.base(t)
         if self.n_extra == 0:
@@ -524,7 +528,8 @@ def run_sampled(plant, controller, reference, x0, u_limit, dt, b_w, noise, imple
         t = jnp.arange(n, dtype=dtype) * (dt * every)
         r = jax.vmap(lambda ti: padded(ti)[0])(t)
         applied = jnp.clip(us, -lim[None, :], lim[None, :])
-        return Trajectory(t=t, x=xs, y=xs @ plant.C.T, r=r, u=us, u_applied=applied, aux=auxs)
+        r_final = final_value(padded, n_steps * dt)
+        return Trajectory(t=t, x=xs, y=xs @ plant.C.T, r=r, u=us, u_applied=applied, aux=auxs, r_final=r_final)
 
     # Any other recorder: its update at every step with the held command, finish with the last one.
     loop = _Loop(plant.C, padded, dt, n_steps, x0, u_limit, None)

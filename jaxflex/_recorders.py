@@ -24,6 +24,7 @@ import numpy as np
 from ._metrics import Metrics
 from ._trajectory import Trajectory
 from ._validation import check_numeric, check_range, fmt, is_concrete
+from .references import final_value
 
 
 class Recorder:
@@ -77,7 +78,8 @@ class Store(Recorder):
         r = jax.vmap(lambda ti: loop.reference(ti)[0])(t)
         y = xs @ loop.plant_C.T
         u_applied = jnp.clip(u, -loop.u_limit[None, :], loop.u_limit[None, :])
-        return Trajectory(t=t, x=xs, y=y, r=r, u=u, u_applied=u_applied, aux=aux)
+        r_final = final_value(loop.reference, loop.n_steps * loop.dt)
+        return Trajectory(t=t, x=xs, y=y, r=r, u=u, u_applied=u_applied, aux=aux, r_final=r_final)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +87,7 @@ class RunningMetrics(Recorder):
     """Measure ``Metrics`` at every step in the scan carry: ``simulate`` returns ``Metrics``.
 
     Attributes:
-        tol: the settling band, a fraction of the slew |r_1(T) - y_1(0)| (0.01).
+        tol: the settling band, a fraction of the slew |r_1(inf) - y_1(0)| (0.01).
         explode_m: |output| [m] beyond which the run counts as diverged (default: only a
             non-finite state, output or command counts).
         tip_tol_m: the tip band of the slew time [m] (1e-4: 0.1 mm).
@@ -113,8 +115,8 @@ class RunningMetrics(Recorder):
             raise ValueError(f"RunningMetrics.tip_tol_m must be finite and > 0 [m], got {fmt(tip)}")
 
     def _band(self, loop: Any) -> tuple[jax.Array, jax.Array]:
-        """(band, r_1(T)): the joint's settling band [m] and its final target [m]."""
-        r_final = loop.reference(loop.n_steps * loop.dt)[0][0]
+        """(band, r_1(inf)): the joint's settling band [m] and its final target [m]."""
+        r_final = final_value(loop.reference, loop.n_steps * loop.dt)[0]  # r_1(inf): where the slew goes
         return self.tol * jnp.abs(r_final - loop.plant_C[0] @ loop.x0), r_final
 
     def init(self, loop: Any) -> Any:
@@ -136,7 +138,7 @@ class RunningMetrics(Recorder):
         r = loop.reference(i * loop.dt)[0]
         # ~(inside) rather than (outside): a NaN sample counts as outside, never as settled.
         last_out = jnp.where(~(jnp.abs(y[0] - r[0]) <= band), i, last_out)  # tracking: against r_1(t)
-        not_there = ~(jnp.abs(y[0] - r_final) <= band)  # the slew: against its final target r_1(T)
+        not_there = ~(jnp.abs(y[0] - r_final) <= band)  # the slew: against its final target r_1(inf)
         last_slew = jnp.where(not_there | ~(jnp.abs(tip) <= self.tip_tol_m), i, last_slew)
         return peaks, (last_out, last_slew)
 

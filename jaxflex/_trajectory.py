@@ -22,6 +22,9 @@ class Trajectory:
         u_applied: voltages after the ``u_limit`` saturation [V].
         aux: what the controller exposes per sample (for the SMC controllers the sliding
             surfaces [output unit / s], shape (n_saved, n_channels)).
+        r_final: r(inf), the outputs at which the reference comes to rest [m], shape (n_outputs,):
+            the target of the slew metrics (``jaxflex.references.final_value``). ``None`` (a
+            trajectory built by hand): the reference at the last sample.
     """
 
     t: jax.Array
@@ -31,3 +34,4 @@ class Trajectory:
     u: jax.Array
     u_applied: jax.Array
     aux: Any
+    r_final: Any = None

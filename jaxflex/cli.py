@@ -62,8 +62,12 @@ def _model_report(rig) -> dict:
         "f": mat(model.f),
     }
     if rig.n_patches == rig.n_modes:  # the paper's full decoupling needs a square D
-        dec = jf.decouple(model)
-        report.update(relative_degree=list(dec.relative_degree), F=mat(dec.F), G=mat(dec.G))
+        try:
+            dec = jf.decouple(model)
+        except jf.DecouplingError as exc:  # a valid rig (a bimorph, say) that only the decoupled SMC cannot use
+            report["decoupling_error"] = str(exc)
+        else:
+            report.update(relative_degree=list(dec.relative_degree), F=mat(dec.F), G=mat(dec.G))
     return report
 
 
@@ -145,6 +149,8 @@ def _run_model(args: argparse.Namespace) -> int:
         print(f"relative degrees: {report['relative_degree']}")
         _print_matrix("F = -D^-1 C A^2", "V per state unit", report["F"])
         _print_matrix("G = D^-1", "V s^2/m", report["G"])
+    elif "decoupling_error" in report:
+        print(f"no full decoupling (the decoupled SMC cannot run on this rig): {report['decoupling_error']}")
     else:
         print(f"no full decoupling: {rig.n_patches} patches for {rig.n_modes} modes (it needs one per mode)")
     return 0

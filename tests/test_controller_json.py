@@ -23,7 +23,7 @@ T_FINAL = "--t-final must be > 0, at most 100000 s (the longest horizon accepted
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """A controller.json per structure (collocated: the main job; decoupled; lqr), as path and record."""
-    problem = slew_problem("collocated", "quintic", t_final=0.5)
+    problem = slew_problem("collocated", "quintic", t_final=0.5, duration_s=0.4)
     root = tmp_path_factory.mktemp("controllers")
     out = {}
     for name in ("collocated", "decoupled", "lqr"):

@@ -30,7 +30,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def slew_job(model):
-    problem = slew_problem(model=model, t_final=0.6)
+    problem = slew_problem(model=model, t_final=0.6, duration_s=0.5)
     return problem, structure_space(problem, tune_eps=True)
 
 

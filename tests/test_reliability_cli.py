@@ -18,7 +18,8 @@ import jaxflex as jf
 from jaxflex.cli import main
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-TINY = "[problem]\nt_final = 0.05\ndt = 5e-4\n[tuner]\niterations = 1\n"
+# A step: a slew must end within its horizon, and a 50 ms horizon keeps these runs tiny.
+TINY = "[problem]\nreference = 'step'\nt_final = 0.05\ndt = 5e-4\n[tuner]\niterations = 1\n"
 
 
 def _env(**extra) -> dict:
@@ -473,7 +474,7 @@ def test_every_config_value_is_used_or_refused_by_name(capsys, tmp_path_factory,
     command, key, value = case
     tmp = tmp_path_factory.mktemp("cfg")
     table, name = key.split(".")
-    lines = {"problem": ["t_final = 0.05", "dt = 5e-4"], "tuner": ["iterations = 1"]}
+    lines = {"problem": ["reference = 'step'", "t_final = 0.05", "dt = 5e-4"], "tuner": ["iterations = 1"]}
     lines.setdefault(table, [])
     lines[table] = [ln for ln in lines[table] if not ln.startswith(f"{name} ")] + [f"{name} = {value}"]
     cfg = tmp / "cfg.toml"

@@ -32,6 +32,7 @@ from tuning.structures import (
 )
 
 T_SHORT = 0.5  # horizon of the gradient checks [s]
+D_SHORT = 0.4  # the slew duration on that horizon [s]: a slew must end within its horizon
 T_SIM = 1.0  # horizon of the simulations and of the commands [s]
 T_MID = 0.3  # an interior time of the 0.8 s quintic slew [s]
 # XLA options for the compiled gradients below: about a third less compile time on a CPU, the
@@ -51,7 +52,7 @@ def _compiled(f, *args):
 @pytest.fixture(scope="module")
 def problem():
     """The main job (collocated SMC, quintic slew) on a short horizon."""
-    return slew_problem("collocated", "quintic", t_final=T_SHORT)
+    return slew_problem("collocated", "quintic", t_final=T_SHORT, duration_s=D_SHORT)
 
 
 @pytest.fixture(scope="module")
@@ -427,7 +428,7 @@ def test_a_slew_of_fixed_duration_tunes_under_jit(problem):
 # Gradients of the tuning cost with respect to the new parameters.
 
 
-def _check_gradient(problem, names, *, h=1e-4, rtol=1e-4, flat=()):
+def _check_gradient(problem, names, *, h=1e-4, rtol=1e-4, flat=(), small=()):
     """jax.grad of the tuning cost in the structure's space against central differences."""
     space = structure_space(problem)
     all_names = space.names()
@@ -447,7 +448,9 @@ def _check_gradient(problem, names, *, h=1e-4, rtol=1e-4, flat=()):
         step = jnp.zeros_like(theta).at[i].set(h)
         fd = (float(value_and_grad(theta + step)[0]) - float(value_and_grad(theta - step)[0])) / (2 * h)
         if name in flat:  # the cost does not see it: both are (numerically) zero
-            assert fd == 0.0 and abs(g[i]) <= 1e-9 * scale, (name, g[i], fd)
+            assert abs(fd) <= 1e-9 * scale and abs(g[i]) <= 1e-9 * scale, (name, g[i], fd)
+        elif name in small:  # a weak dependence: it agrees to the differences' round-off
+            assert g[i] == pytest.approx(fd, rel=rtol, abs=1e-8 * scale), name
         else:
             assert abs(g[i]) > 1e-8 * scale, name
             assert g[i] == pytest.approx(fd, rel=rtol), name
@@ -457,16 +460,16 @@ def _check_gradient(problem, names, *, h=1e-4, rtol=1e-4, flat=()):
 def test_cost_gradient_wrt_duration_and_modal_gains_matches_central_differences():
     # One compiled gradient for both: the partial structure's space holds the slew's
     # duration T (the reference path every structure shares) and the PZT channels' gains.
-    problem = slew_problem("partial", "quintic", t_final=T_SHORT)
+    problem = slew_problem("partial", "quintic", t_final=T_SHORT, duration_s=D_SHORT)
     names = ["log_T", "log_lam_a1", "log_lam_a2", "log_k_a1", "log_k_a2", "log_rate_a1", "log_rate_a2"]
-    # Mode 1's switching is saturated all along (|s| / eps >> 1, tanh = +-1 to the bit):
-    # its switching rate is exactly flat.
-    g = _check_gradient(problem, [*names, "log_lam_theta"], flat=("log_rate_a1",))
+    # Mode 1's switching is saturated nearly all along (|s| / eps >> 1, tanh = +-1 to the bit):
+    # its switching rate is flat to round-off.
+    g = _check_gradient(problem, [*names, "log_lam_theta"], flat=("log_rate_a1",), small=("log_rate_a2",))
     assert g["log_T"] != 0.0
 
 
 def test_lqr_cost_gradient_wrt_its_weights_matches_central_differences():
-    problem = slew_problem("lqr", "quintic", t_final=T_SHORT)
+    problem = slew_problem("lqr", "quintic", t_final=T_SHORT, duration_s=D_SHORT)
     space = structure_space(problem)
     n_x, n_in = problem.model.n_states, problem.model.n_inputs
     assert space.names()[: n_x + n_in] == [f"log_q_{i}" for i in range(n_x)] + ["log_r_theta", "log_r_a1", "log_r_a2"]
@@ -493,7 +496,9 @@ def test_structure_space_bounds_the_collocated_hub_and_searches_the_duration(pro
     for name in ("log_lam_theta", "log_rate_theta"):
         assert space.hi[names.index(name)] == pytest.approx(math.log(limit), rel=1e-12)
     i = names.index("log_T")
-    np.testing.assert_allclose([space.lo[i], space.hi[i]], np.log(DURATION_BOUNDS), rtol=1e-12)
+    # The slew must end within the horizon: the duration's upper bound is at most t_final.
+    bounds = (DURATION_BOUNDS[0], min(DURATION_BOUNDS[1], problem.t_final))
+    np.testing.assert_allclose([space.lo[i], space.hi[i]], np.log(bounds), rtol=1e-12)
     np.testing.assert_array_equal(space.initial(), space.flatten())  # the start is inside the box
     _, reference = space.unflatten(space.initial().at[i].set(math.log(0.5)))
     assert float(reference.duration) == pytest.approx(0.5)
@@ -657,7 +662,7 @@ def test_a_job_reuses_a_built_model_and_monte_carlo_takes_the_tuned_reference(pr
     from tuning.montecarlo import monte_carlo
     from tuning.sampling import sample
 
-    again = slew_problem("partial", "zv", model=model, t_final=T_SHORT)
+    again = slew_problem("partial", "zv", model=model, t_final=T_SHORT, duration_s=D_SHORT)
     assert again.model is model
     with pytest.raises(ValueError, match="give params or model, not both"):
         slew_problem("collocated", "quintic", model=model, params=jf.LinkParams.paper())

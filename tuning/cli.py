@@ -261,7 +261,7 @@ def _run_tune(args: argparse.Namespace) -> int:
     problem = problem_from_config(cfg, structure, reference)
     if not paper:
         for key in ("free_lam", "free_k"):
-            if any(not v for v in kwargs.pop(key)):
+            if not np.all(kwargs.pop(key)):
                 raise ValueError(f"config: tuner.{key} applies to the paper's decoupled/joint job on a step only")
         for key in ("lam_bounds", "k_span", "tune_eps"):  # the structure's space sets them (switching rates tuned)
             kwargs.pop(key, None)

@@ -352,7 +352,10 @@ def problem_from_config(cfg: dict, structure: str | None = None, reference: str 
         eps_courant=p["eps_courant"],
         saturate=p["saturate"],
     )
-    problem = problem.replace(controller=problem.controller.replace(gains=initial_gains(cfg, problem)))
+    gains = initial_gains(cfg, problem)
+    if structure == "joint":  # the joint-only law has one channel: the joint's entries of [initial] (the first)
+        gains = jax.tree_util.tree_map(lambda g: g[..., :1], gains)
+    problem = problem.replace(controller=problem.controller.replace(gains=gains))
     problem.validate()
     return problem
 
@@ -492,8 +495,9 @@ def tuner_kwargs(cfg: dict) -> dict:
         "gradient": t["gradient"],
         "learning_rate": t["learning_rate"],
         "lr_decay": t["lr_decay"],
-        "free_lam": t["free_lam"],
-        "free_k": t["free_k"],
+        # Not given: every channel free, whatever the structure's channel count (the joint-only law has one).
+        "free_lam": t["free_lam"] if "tuner.free_lam" in cfg.get("given", ()) else True,
+        "free_k": t["free_k"] if "tuner.free_k" in cfg.get("given", ()) else True,
         "tune_eps": t["tune_eps"],
         "lam_bounds": (t["lam_min"], t["lam_max"]),
         "k_span": t["k_span"],

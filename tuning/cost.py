@@ -207,7 +207,7 @@ def cost_terms(problem: TuningProblem, traj: jf.Trajectory, slew: Any = None) ->
         settle=soft_settle_time(traj.t, e_rel, problem.spec.settle_tol, w.settle_width) / problem.t_final,
         slew=soft_slew_time(
             traj.t,
-            (traj.y[:, 0] - traj.r[-1, 0]) / slew,  # the joint against its final target
+            (traj.y[:, 0] - jf.slew_target(traj)[0]) / slew,  # the joint against its final target r_1(inf)
             jf.tip_deflection(traj),
             problem.spec.settle_tol,
             problem.spec.recorder_tip_tol_m,

@@ -199,6 +199,10 @@ class TuningProblem:
         if not isinstance(self.reference, jf.Reference):
             raise ValueError(f"problem.reference must be a jf.Reference, got {type(self.reference).__name__}")
         self.reference.validate(self.n_channels)
+        try:
+            jf.references.check_horizon(self.reference, self.t_final)
+        except ValueError as exc:
+            raise ValueError(f"problem.reference: {exc}") from None
         if self.controller is None or not callable(self.controller):
             raise ValueError(f"problem.controller must be a jf.Controller, got {type(self.controller).__name__}")
         if hasattr(self.controller, "validate"):

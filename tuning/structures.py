@@ -268,8 +268,16 @@ def slew_problem(
             f"duration_s must lie in [{DURATION_BOUNDS[0]:g}, {DURATION_BOUNDS[1]:g}] s, got {duration_s!r}"
         )
     settings = {"t_final": SLEW_T_FINAL, "dt": SLEW_DT, "weights": slew_weights(), **overrides}
+    # The base's own controller is replaced below: the joint-only law, which any rig can build (the
+    # paper's decoupled SMC would refuse a rig that cannot be decoupled, such as a bimorph).
     base = default_problem(
-        slew_deg=slew_deg, params=params, n_elements=n_elements, model=model, switching=switching, **settings
+        slew_deg=slew_deg,
+        params=params,
+        n_elements=n_elements,
+        model=model,
+        controller="joint",
+        switching=switching,
+        **settings,
     )
     model = base.model
     ref = build_reference(reference, model, base.reference.y, duration_s)
@@ -328,13 +336,28 @@ class LQRGain:
         return with_law(controller, law_of(controller).with_weights()), reference
 
 
-def duration_leaves(reference: Any) -> list[Leaf]:
-    """The slew-duration leaf of a reference (none for a set-point)."""
+def duration_leaves(reference: Any, t_final: float = math.inf) -> list[Leaf]:
+    """The slew-duration leaf of a reference (none for a set-point).
+
+    Its bounds are ``DURATION_BOUNDS``, and the slew must end within the horizon ``t_final`` [s]
+    (a slew cut short by it is never done, README Model notes 22): the upper bound is at most
+    ``t_final`` less the slew's start and, for a shaped slew, the shaper's delay.
+    """
     if isinstance(reference, jf.references.QuinticSlew):
-        return [Leaf("reference.duration", log=True, bounds=DURATION_BOUNDS, label="T")]
-    if isinstance(reference, jf.references.ShapedSlew) and isinstance(reference.base, jf.references.QuinticSlew):
-        return [Leaf("reference.base.duration", log=True, bounds=DURATION_BOUNDS, label="T")]
-    return []
+        path, slew, extra_s = "reference.duration", reference, 0.0
+    elif isinstance(reference, jf.references.ShapedSlew) and isinstance(reference.base, jf.references.QuinticSlew):
+        path, slew, extra_s = "reference.base.duration", reference.base, float(reference.shaper_duration)
+    else:
+        return []
+    lo, hi = DURATION_BOUNDS
+    hi = min(hi, float(t_final) - float(slew.t0) - extra_s)
+    if not hi > lo:
+        raise ValueError(
+            f"the slew's duration is searched in [{lo:g}, {DURATION_BOUNDS[1]:g}] s and must end within the horizon "
+            f"t_final = {float(t_final):g} s (start {float(slew.t0):g} s, shaper {extra_s:g} s): give t_final > "
+            f"{lo + float(slew.t0) + extra_s:g} s"
+        )
+    return [Leaf(path, log=True, bounds=(lo, hi), label="T")]
 
 
 def structure_space(
@@ -347,7 +370,7 @@ def structure_space(
     log R (±10 e-folds around the start, K recomputed by the ``LQRGain`` tie); plus the
     slew's duration T when ``tune_duration``. ``kwargs`` go to ``gain_space``.
     """
-    extra = duration_leaves(problem.reference) if tune_duration else []
+    extra = duration_leaves(problem.reference, problem.t_final) if tune_duration else []
     ctrl = law_of(problem.controller)
     at = law_path(problem.controller)
     estimator = getattr(problem.controller, "estimator", None)
@@ -369,6 +392,15 @@ def structure_space(
         limit[0] = sampled_hub_rate_limit(problem) if problem.sampled else hub_rate_limit(problem)
         kwargs.setdefault("rate_limit", limit)
         if problem.sampled:
+            if not limit[0] >= REALTIME_MIN_RATE:
+                m = problem.model
+                raise ValueError(
+                    f"the sampled loop (period {problem.implementation.period:g} s, delay "
+                    f"{problem.implementation.delay} samples) on this rig is unstable for every hub rate from "
+                    f"{REALTIME_MIN_RATE:g} 1/s (the largest stable one is {limit[0]:.3g} 1/s): the rig, with "
+                    f"[plant] L = {float(np.asarray(m.length)):g} m and omega_1 = {float(np.asarray(m.omega)[0]):.3g} "
+                    "rad/s, is beyond the collocated law's reach; check its [plant] values or [realtime] period"
+                )
             floor = np.ones(n)
             floor[0] = REALTIME_MIN_RATE
             kwargs.setdefault("rate_floor", floor)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -111,7 +112,7 @@ def decouple(model: Model, relative_degree: Sequence[int] | None = None) -> Deco
     D = jnp.stack(rows_d)
     A_tilde = jnp.stack(rows_a)
     if is_concrete(D):
-        _check_decouplable(np.asarray(D, dtype=float), np.asarray(model.f, dtype=float))
+        _check_decouplable(np.asarray(D, dtype=float), np.asarray(model.f, dtype=float), model.length)
     G = jnp.linalg.inv(D)
     # A direct solve (not G @ Ã) keeps D F + Ã at round-off: with |F| up to 1e9 this is
     # ~60x closer to exact double integrators than multiplying by the explicit inverse.
@@ -119,8 +120,8 @@ def decouple(model: Model, relative_degree: Sequence[int] | None = None) -> Deco
     return Decoupling(F=F, G=G, relative_degree=relative_degree)
 
 
-def _check_decouplable(D: np.ndarray, f: np.ndarray) -> None:
-    """Raise DecouplingError naming the cause when D is (numerically) singular."""
+def _check_decouplable(D: np.ndarray, f: np.ndarray, length: Any = None) -> None:
+    """Raise DecouplingError naming the cause, and the rig parameters behind it, when D is (numerically) singular."""
     if not np.all(np.isfinite(D)):
         raise DecouplingError("the decoupling matrix D = C A B is not finite: check the model parameters")
     row = np.linalg.norm(D, axis=1)
@@ -135,19 +136,22 @@ def _check_decouplable(D: np.ndarray, f: np.ndarray) -> None:
     cond = sv[0] / sv[-1] if sv[-1] > 0 else np.inf
     if cond <= _COND_MAX:
         return
-    cause = "the inputs do not act independently on the outputs"
+    beam = f"L = {float(np.asarray(length)):g} m" if length is not None and is_concrete(length) else "L"
+    where = f"the patches' places r_s, r_e (and signs sgn_zc) on the beam of {beam} set their modal forces"
+    cause = f"the inputs do not act independently on the outputs ({where})"
     fp = f[1:, 1:]
     if fp.size:
         norms = np.linalg.norm(fp, axis=0)
         for a in range(fp.shape[1]):
             if norms[a] < 1e-12 * max(norms.max(), 1e-300):
-                cause = f"PZT patch {a + 1} excites no mode (its modal force column is zero)"
+                cause = f"PZT patch {a + 1} excites no mode (its modal force column is zero; {where})"
                 break
             for b in range(a + 1, fp.shape[1]):
                 cos = abs(fp[:, a] @ fp[:, b]) / (norms[a] * norms[b])
                 if cos > 1 - 1e-9:
                     cause = (
-                        f"PZT patches {a + 1} and {b + 1} produce the same modal forces (are they at the same place?)"
+                        f"PZT patches {a + 1} and {b + 1} produce the same modal forces, up to sign ({where}: a "
+                        "bimorph, two patches at one place, or patches short against L act as one)"
                     )
                     break
     raise DecouplingError(f"the system cannot be decoupled: D = C A B is singular (condition {cond:.3g}); {cause}")

@@ -14,10 +14,22 @@ and implement ``__call__``.
 
 from ._base import Reference as Reference
 from ._base import as_reference as as_reference
+from ._base import check_horizon as check_horizon
+from ._base import final_value as final_value
 from ._setpoint import Setpoint as Setpoint
 from ._slew import REFERENCE_KINDS as REFERENCE_KINDS
 from ._slew import QuinticSlew as QuinticSlew
 from ._slew import ShapedSlew as ShapedSlew
 from ._slew import slew_reference as slew_reference
 
-__all__ = ["REFERENCE_KINDS", "QuinticSlew", "Reference", "Setpoint", "ShapedSlew", "as_reference", "slew_reference"]
+__all__ = [
+    "REFERENCE_KINDS",
+    "QuinticSlew",
+    "Reference",
+    "Setpoint",
+    "ShapedSlew",
+    "as_reference",
+    "check_horizon",
+    "final_value",
+    "slew_reference",
+]

@@ -27,6 +27,11 @@ class Setpoint(Reference):
 
     y: jax.Array
 
+    @property
+    def end_time(self) -> float:
+        """0: a set-point is at rest from the start."""
+        return 0.0
+
     def validate(self, n_outputs: int) -> None:
         check_shape("y_ref", self.y, (n_outputs,))
         if is_concrete(self.y) and not np.all(np.isfinite(np.asarray(self.y))):

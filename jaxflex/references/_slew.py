@@ -260,11 +260,11 @@ class ShapedSlew(Reference):
         return (self.n_impulses - 1) * self.half_period()
 
     @property
-    def end_time(self) -> jax.Array:
-        """When the shaped reference comes to rest [s]: the base's ``end_time`` plus ``shaper_duration``."""
-        if not hasattr(self.base, "end_time"):
-            raise AttributeError(f"the base reference ({type(self.base).__name__}) has no end_time")
-        return self.base.end_time + self.shaper_duration
+    def end_time(self) -> jax.Array | None:
+        """When the shaped reference comes to rest [s]: the base's ``end_time`` plus ``shaper_duration``
+        (``None`` if the base's end is not known)."""
+        end = getattr(self.base, "end_time", None)
+        return None if end is None else end + self.shaper_duration
 
     def __call__(self, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         amplitudes, times = self.impulses()
