@@ -27,6 +27,7 @@ import pathlib
 import tomllib
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -99,6 +100,18 @@ def _values(where: str, v: Any, n: int | None, what: str) -> list[float]:
     return [x] * (1 if n is None else n)
 
 
+# The models built by Rig.model(), by rig (the few most recent): an FEM build costs about a second.
+_MODELS: dict = {}
+_MODELS_KEPT = 8
+
+
+def _rig_key(rig: Any) -> tuple:
+    leaves = [np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(rig.params)]
+    arrays = tuple((a.dtype.str, a.shape, a.tobytes()) for a in leaves)
+    treedef = str(jax.tree_util.tree_structure(rig.params))
+    return (arrays, treedef, rig.n_elements, rig.pzt_cross_stiffness, bool(jax.config.jax_enable_x64))
+
+
 @dataclasses.dataclass(frozen=True)
 class Rig:
     """One manipulator: its ``LinkParams`` and how its beam is discretised.
@@ -139,8 +152,20 @@ class Rig:
         return cls(LinkParams.paper(n_modes), n_elements)
 
     def model(self):
-        """The modal model of the rig (``jaxflex.build_model``)."""
-        return build_model(self.params, self.n_elements, self.n_modes, pzt_cross_stiffness=self.pzt_cross_stiffness)
+        """The modal model of the rig (``jaxflex.build_model``).
+
+        Built once per rig and process: a ``Model`` is an immutable pytree, so the commands that
+        each need the nominal model of one rig (a tune, its export, its check) share one build.
+        """
+        key = _rig_key(self)
+        model = _MODELS.get(key)
+        if model is None:
+            cross = self.pzt_cross_stiffness
+            model = build_model(self.params, self.n_elements, self.n_modes, pzt_cross_stiffness=cross)
+            if len(_MODELS) >= _MODELS_KEPT:
+                _MODELS.pop(next(iter(_MODELS)))
+            _MODELS[key] = model
+        return model
 
     # -- tables -------------------------------------------------------------------------------
 
