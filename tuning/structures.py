@@ -342,7 +342,7 @@ def duration_leaves(reference: Any, t_final: float = math.inf) -> list[Leaf]:
     """The slew-duration leaf of a reference (none for a set-point).
 
     Its bounds are ``DURATION_BOUNDS``, and the slew must end within the horizon ``t_final`` [s]
-    (a slew cut short by it is never done, README Model notes 22): the upper bound is at most
+    (a slew cut short by it is never done, README Model notes 16): the upper bound is at most
     ``t_final`` less the slew's start and, for a shaped slew, the shaper's delay.
     """
     if isinstance(reference, jf.references.QuinticSlew):

@@ -51,7 +51,7 @@ class Reference:
 def final_value(reference: Reference, t_final: Any) -> jax.Array:
     """r(inf), the outputs at which ``reference`` comes to rest: r(max(end_time, t_final)) [m].
 
-    The target the slew metrics measure against (README, Model notes 22). A reference whose
+    The target the slew metrics measure against (README, Model notes 16). A reference whose
     ``end_time`` is ``None`` gives r(t_final). Pure JAX: traced durations give a traced value, and
     a slew that ends after the horizon then has a target its response has not reached.
     """
