@@ -102,8 +102,10 @@ def _note_other_tables(path: str) -> None:
     only, so a misspelt [tuner] or [problem] is not caught here (``jaxflex tune`` checks them all)."""
     import tomllib
 
-    with open(path, "rb") as f:  # Rig.from_toml has read and validated it already
-        others = sorted(k for k in tomllib.load(f) if k != "plant")
+    from jaxflex import io
+
+    # Rig.from_toml has read and validated it already (read again the same bounded way: a regular file)
+    others = sorted(k for k in tomllib.loads(io.read_text(path, f"rig file {path}")) if k != "plant")
     if others:
         tables = ", ".join(f"[{k}]" for k in others)
         print(

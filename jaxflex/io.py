@@ -1,7 +1,13 @@
-"""Atomic file output and a dependency-free progress line (public: ``jaxflex.io``).
+"""Atomic file output, bounded file input and a dependency-free progress line (public: ``jaxflex.io``).
 
 Every file jaxflex writes goes to a temporary file in the same folder first and is then
 renamed over the target, so an interrupted run never leaves a half-written result.
+
+Every file jaxflex reads (a TOML config or rig, a controller.json, a gains file, a checkpoint) is
+read by ``read_bytes`` / ``read_text`` / ``read_json``: a regular file only (a FIFO, a device or a
+folder is refused before anything is read, so nothing hangs), at most ``MAX_INPUT_BYTES``, its
+path within the file system's name and path lengths; JSON nested at most ``MAX_JSON_DEPTH``
+deep and without a duplicate key. Each refusal is a ``ValueError`` naming the file.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ import contextlib
 import json
 import os
 import pathlib
+import stat
 import sys
 import tempfile
 import time
@@ -43,14 +50,74 @@ def _umask() -> int:
     return mask
 
 
+#: The largest input file jaxflex reads [bytes] (a config, a rig, a controller.json, a checkpoint: kB each).
+MAX_INPUT_BYTES = 64 * 2**20
+#: The deepest nesting a JSON input may have (jaxflex's own files nest 5 deep).
+MAX_JSON_DEPTH = 64
+_NAME_MAX, _PATH_MAX = 255, 4096  # where the file system does not say (os.pathconf)
+
+
+def _shown(path: str | os.PathLike, limit: int = 80) -> str:
+    text = os.fspath(path)
+    text = text if isinstance(text, str) else os.fsdecode(text)
+    return text if len(text) <= limit else f"{text[: limit - 20]}...{text[-17:]} ({len(text)} characters)"
+
+
+def _pathconf(folder: bytes, name: str, fallback: int) -> int:
+    try:
+        value = os.pathconf(folder, name)
+    except (OSError, ValueError, AttributeError):
+        return fallback
+    return fallback if value is None or value <= 0 else int(value)
+
+
+def check_path(path: str | os.PathLike, option: str, *, room: int = 0, named: bool = False) -> None:
+    """Raise ``ValueError`` naming ``option`` for a path the file system cannot take: empty, a component
+    longer than its NAME_MAX (``os.pathconf``, else 255 bytes) or the whole longer than PATH_MAX less
+    ``room`` (what an output folder needs for the names written in it). Nothing is created.
+
+    ``named``: ``option`` names the path already (a label such as ``"config FILE"``)."""
+    raw = os.fsencode(os.fspath(path))
+    what = option if named else f"{option} {_shown(path)}"
+    if not raw:
+        raise ValueError(f"{option} is empty: give a file or folder name ('.' for the current folder)")
+    if b"\0" in raw:
+        raise ValueError(f"{option} {_shown(path)!r} holds a NUL character, which no file name may hold")
+    probe = b"/" if raw.startswith(b"/") else b"."
+    name_max = _pathconf(probe, "PC_NAME_MAX", _NAME_MAX)
+    for part in raw.split(b"/"):
+        if not part:
+            continue
+        if len(part) > name_max:
+            raise ValueError(
+                f"{what}: the name {os.fsdecode(part[:24])!r}... is {len(part)} bytes long, "
+                f"more than the {name_max} this file system takes (NAME_MAX): give a shorter name"
+            )
+        step = os.path.join(probe, part)
+        if os.path.isdir(step):  # the limits of the file system the next name lives on
+            probe = step
+            name_max = _pathconf(probe, "PC_NAME_MAX", name_max)
+    path_max = _pathconf(probe, "PC_PATH_MAX", _PATH_MAX) - 1 - room  # (PATH_MAX counts the final NUL)
+    if len(raw) > path_max:
+        extra = f", less {room} for the files written in it" if room else ""
+        raise ValueError(
+            f"{what} is {len(raw)} bytes long, more than the {path_max} a path may have here "
+            f"(PATH_MAX{extra}): give a shorter path"
+        )
+
+
 def check_output_dir(path: str | os.PathLike, option: str = "--out") -> pathlib.Path:
     """Raise ``ValueError`` naming ``option`` if ``path`` cannot become an output folder.
 
-    Checked before any computation, so that a run does not fail at its first write: the
-    path must be a folder or not exist yet, and its nearest existing ancestor a writable
-    folder in which a folder can be made (tried with an empty one, removed again). Nothing is
-    left behind.
+    Checked before any computation, so that a run does not fail at its first write: the path
+    must not be empty, its names and its length must fit the file system (``check_path``, with
+    room for the names written in it), it must be a folder or not exist yet, and its nearest
+    existing ancestor a writable folder in which a folder can be made (tried with an empty one,
+    removed again). Nothing is left behind.
     """
+    if os.fspath(path) in ("", b""):
+        raise ValueError(f"{option} is empty: give a folder name ('.' for the current folder)")
+    check_path(path, option, room=_NAME_MAX + 1)
     path = pathlib.Path(path)
     if path.exists() and not path.is_dir():
         raise ValueError(f"{option} {path} exists and is not a folder")
@@ -72,16 +139,109 @@ def check_output_dir(path: str | os.PathLike, option: str = "--out") -> pathlib.
     return path
 
 
-def read_text(path: str | os.PathLike, label: str, hint: str = "") -> str:
-    """The UTF-8 text of ``path``; ``ValueError`` naming ``label`` (e.g. ``"config FILE"``) for a
-    file that cannot be read or is not UTF-8 (with the offending byte, then ``hint``)."""
+def _file_kind(mode: int) -> str:
+    for test, kind in (
+        (stat.S_ISDIR, "a folder"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def read_bytes(path: str | os.PathLike, label: str, *, max_bytes: int = MAX_INPUT_BYTES) -> bytes:
+    """The bytes of the regular file ``path``, at most ``max_bytes``; ``ValueError`` naming ``label``
+    (e.g. ``"config FILE"``) for a path too long for the file system, a file that cannot be read, a
+    FIFO, a device or a folder (refused before it is opened for reading: nothing waits on a pipe or
+    reads a device without end) and a file larger than ``max_bytes``."""
+    check_path(path, label, named=True)
+    too_big = f"{label} is larger than {max_bytes} bytes, more than any jaxflex input file: give the right file"
     try:
-        return pathlib.Path(path).read_bytes().decode("utf-8")
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{label} is {_file_kind(st.st_mode)}, not a regular file: give a file")
+        if st.st_size > max_bytes:
+            raise ValueError(too_big)
+        # O_NONBLOCK: should the path have become a FIFO since the stat, the open does not wait for a writer.
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise ValueError(f"{label} is {_file_kind(st.st_mode)}, not a regular file: give a file")
+            chunks, size = [], 0
+            while chunk := os.read(fd, min(2**20, max_bytes + 1 - size)):
+                chunks.append(chunk)
+                size += len(chunk)
+                if size > max_bytes:  # (a file that grows while it is read)
+                    raise ValueError(too_big)
+        finally:
+            os.close(fd)
     except OSError as exc:
-        raise ValueError(f"cannot read {label}: {exc.strerror}") from None
+        raise ValueError(f"cannot read {label}: {exc.strerror or exc}") from None
+    return b"".join(chunks)
+
+
+def read_text(path: str | os.PathLike, label: str, hint: str = "", *, max_bytes: int = MAX_INPUT_BYTES) -> str:
+    """The UTF-8 text of ``path`` (``read_bytes``); ``ValueError`` naming ``label`` (e.g. ``"config FILE"``)
+    for a file that cannot be read or is not UTF-8 (with the offending byte, then ``hint``)."""
+    data = read_bytes(path, label, max_bytes=max_bytes)
+    try:
+        return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         byte = exc.object[exc.start]
         raise ValueError(f"{label} is not UTF-8 text (byte {byte:#04x} at offset {exc.start}){hint}") from None
+
+
+class _Duplicated(dict):
+    """A JSON object that named a key twice (``duplicate``: the first such key)."""
+
+    duplicate: str = ""
+
+
+def _object_pairs(pairs: list[tuple[str, Any]]) -> dict:
+    obj = dict(pairs)
+    if len(obj) == len(pairs):
+        return obj
+    seen: set[str] = set()
+    out = _Duplicated(obj)
+    out.duplicate = next(k for k, _ in pairs if k in seen or seen.add(k))
+    return out
+
+
+def parse_json(text: str, label: str, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
+    """``json.loads(text)``; ``ValueError`` naming ``label`` for text that is not JSON, nested deeper than
+    ``max_depth`` (objects and lists) or with a key named twice in one object (naming it and where)."""
+    try:
+        data = json.loads(text, object_pairs_hook=_object_pairs)
+    except RecursionError:
+        raise ValueError(f"{label} is nested deeper than the {max_depth} levels a jaxflex JSON file may have") from None
+    except ValueError as exc:  # (json.JSONDecodeError, and an integer of more digits than Python converts)
+        raise ValueError(f"{label} is not JSON ({exc})") from None
+    stack: list[tuple[Any, str, int]] = [(data, "", 1)]
+    while stack:  # (no recursion: depth checked before anyone walks the document)
+        node, where, depth = stack.pop()
+        if not isinstance(node, (dict, list)):
+            continue
+        if depth > max_depth:
+            raise ValueError(f"{label} is nested deeper than the {max_depth} levels a jaxflex JSON file may have")
+        if isinstance(node, _Duplicated):
+            raise ValueError(
+                f"{label}: key {node.duplicate!r} appears twice in {where or 'the top-level object'} (a JSON object "
+                "names each key once; jaxflex does not pick one): remove one"
+            )
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for k, v in items:
+            stack.append((v, f"{where}[{k}]" if isinstance(node, list) else f"{where}.{k}" if where else k, depth + 1))
+    return data
+
+
+def read_json(path: str | os.PathLike, label: str, hint: str = "", *, max_bytes: int = MAX_INPUT_BYTES) -> Any:
+    """The JSON document of ``path``: ``read_text`` then ``parse_json`` (bounded size and depth, no duplicate
+    key); every refusal a ``ValueError`` naming ``label`` (e.g. ``"--controller FILE"``)."""
+    return parse_json(read_text(path, label, hint, max_bytes=max_bytes), label)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

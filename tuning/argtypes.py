@@ -7,6 +7,9 @@ argparse prefixes it with the option's name. The factory is ``jaxflex._validatio
 
 from __future__ import annotations
 
+import argparse
+import pathlib
+
 from jaxflex._validation import int_option
 
 non_negative_int = int_option(0, name="non-negative integer")
@@ -17,3 +20,10 @@ SEED_MAX = 2**63 - 1
 
 seed = int_option(0, SEED_MAX, name="seed")
 """A PRNG seed: an integer from 0 to 2**63 - 1, what ``jax.random.key`` accepts."""
+
+
+def path(text: str) -> pathlib.Path:
+    """A file or folder name: refuses the empty string, which ``pathlib.Path`` would take as the current folder."""
+    if not text:
+        raise argparse.ArgumentTypeError("must name a file or folder, got ''")
+    return pathlib.Path(text)

@@ -286,7 +286,11 @@ def load_config(path: str | pathlib.Path | None) -> dict:
     """Read and validate a TOML file (``None``: the defaults)."""
     if path is None:
         return validate_config({})
+    if not str(path):  # (pathlib.Path("") is the current folder)
+        raise ValueError("--config is empty: give a TOML file")
     path = pathlib.Path(path)
+    # A regular file of at most jf.io.MAX_INPUT_BYTES, its name within the file system's limits (a FIFO or
+    # a device such as /dev/zero is refused before it is read).
     text = jf.io.read_text(path, f"config {path}", ": TOML files must be UTF-8; save it as UTF-8")
     try:
         raw = tomllib.loads(text)

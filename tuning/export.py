@@ -32,7 +32,6 @@ and applied from t_{k+d} until the next sample.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import pathlib
@@ -139,29 +138,66 @@ def _fields(controller: Any) -> dict[str, Any]:
 
 
 def controller_record(
-    problem: Any, controller: Any = None, reference: Any = None, *, rig: jf.Rig | None = None, **extra: Any
+    problem: Any, controller: Any = None, reference: Any = None, *, rig: jf.Rig | None = None
 ) -> dict[str, Any]:
     """The ``controller.json`` document of a controller and reference on ``problem``'s model.
 
     ``rig``: the rig the model was built from (its ``[plant]`` table is recorded as ``plant``,
-    so that ``jaxflex montecarlo --controller`` samples around it); checked against the model.
+    so that ``jaxflex montecarlo --controller`` samples around it); without one, the default preset
+    (``jf.Rig.paper``), which the file then names by ``plant: null``. Either way the model must be
+    that rig's model (``read_controller`` refuses a file whose arrays are not).
     """
     controller = problem.controller if controller is None else controller
     reference = problem.reference if reference is None else reference
     model = problem.model
-    if rig is not None:
-        _check_rig(rig, model)
+    _check_rig(rig, model)
+    return _document(
+        model,
+        controller,
+        reference,
+        limits=problem.limits.tolist(),
+        dt=float(problem.dt),
+        t_final=float(problem.t_final),
+        saturate=bool(problem.saturate),
+        implementation=implementation_record(problem, controller),
+        rig=rig,
+    )
+
+
+#: The sections of a controller.json, in the order written.
+SECTIONS = (
+    "format", "structure", "state_order", "mode_normalisation", "units", "phi_tip", "law", "gains", "switching",
+    "reference", "u_limit_V", "dt", "t_final", "saturate", "model", "plant", "fields", "implementation",
+)  # fmt: skip
+MODE_NORMALISATION = (
+    "a_i are the amplitudes of clamped-free beam modes phi_i normalised so that "
+    "int_0^L phi_i^2 dx = L (|phi_i(L)| = 2); the tip deflection is w(L) = sum_i phi_i(L) a_i [m]"
+)
+UNITS = {"theta": "rad", "a_i": "m", "u": "V", "outputs": "m (L theta, phi_i(L) a_i)"}
+
+
+def _document(
+    model: jf.Model,
+    controller: Any,
+    reference: Any,
+    *,
+    limits: list[float],
+    dt: float,
+    t_final: float,
+    saturate: bool,
+    implementation: dict[str, Any],
+    rig: jf.Rig | None,
+) -> dict[str, Any]:
+    """Every section of a controller.json (``SECTIONS``): what jaxflex writes, and what ``read_controller``
+    expects of a file it has read back."""
     name = structure_of(controller)
     gains = getattr(law_of(controller), "gains", None)
     record = {
         "format": FORMAT,
         "structure": name,
         "state_order": _state_order(model.n_modes),
-        "mode_normalisation": (
-            "a_i are the amplitudes of clamped-free beam modes phi_i normalised so that "
-            "int_0^L phi_i^2 dx = L (|phi_i(L)| = 2); the tip deflection is w(L) = sum_i phi_i(L) a_i [m]"
-        ),
-        "units": {"theta": "rad", "a_i": "m", "u": "V", "outputs": "m (L theta, phi_i(L) a_i)"},
+        "mode_normalisation": MODE_NORMALISATION,
+        "units": dict(UNITS),
         "phi_tip": np.asarray(model.phi_tip, float).tolist(),
         "law": _listify(law_matrices(controller, model)),
         "gains": None
@@ -169,10 +205,10 @@ def controller_record(
         else {f: np.asarray(getattr(gains, f), float).tolist() for f in ("lam", "k", "eps")},
         "switching": getattr(law_of(controller), "switching", None),
         "reference": reference_report(reference),
-        "u_limit_V": problem.limits.tolist(),
-        "dt": float(problem.dt),
-        "t_final": float(problem.t_final),
-        "saturate": bool(problem.saturate),
+        "u_limit_V": list(limits),
+        "dt": dt,
+        "t_final": t_final,
+        "saturate": saturate,
         "model": {
             "n_elements": int(model.nodal.shape[0]) // 2 - 1,
             "n_modes": int(model.n_modes),
@@ -182,9 +218,9 @@ def controller_record(
         },
         "plant": None if rig is None else rig.to_table(),
         "fields": _listify(_fields(controller)),
-        "implementation": implementation_record(problem, controller),
-        **extra,
+        "implementation": implementation,
     }
+    assert tuple(record) == SECTIONS
     return record
 
 
@@ -193,15 +229,22 @@ def implementation_record(problem: Any, controller: Any) -> dict[str, Any]:
     impl = problem.implementation
     if not isinstance(impl, jf.Sampled):
         return {"kind": "continuous"}
-    model = problem.model
+    truth = problem.truth
+    return _implementation_section(impl, problem.model, controller, int(truth.n_modes), jf.plant.motor_of(truth))
+
+
+def _implementation_section(
+    impl: Any, model: jf.Model, controller: Any, truth_modes: int, motor: Any
+) -> dict[str, Any]:
+    if not isinstance(impl, jf.Sampled):
+        return {"kind": "continuous"}
     out: dict[str, Any] = {
         "kind": "sampled",
         "period_s": impl.period,
         "delay_samples": impl.delay,
         "integrator": impl.integrator,
-        "truth_modes": int(problem.truth.n_modes),
+        "truth_modes": truth_modes,
     }
-    motor = jf.plant.motor_of(problem.truth)
     if motor is not None:
         out["motor"] = {
             "R_ohm": float(motor.R),
@@ -312,10 +355,54 @@ def implementation_from(record: dict, model: jf.Model) -> tuple[Any, int]:
     return jf.Sampled(sensors=sensors, period=period, delay=delay, integrator=integrator), (truth, motor)
 
 
-def _check_rig(rig: jf.Rig, model: jf.Model) -> None:
+PLANT_RTOL = 1e-9
+"""Relative tolerance within which ``model.arrays`` must be the model of ``plant`` (rebuilt by ``jf.Rig.model()``;
+on the machine that wrote the file the two are the same to the bit). A float32 model: 1000 of its round-offs."""
+
+_MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(jf.Model))
+
+
+def _n_elements(model: jf.Model) -> int:
+    return int(model.nodal.shape[0]) // 2 - 1
+
+
+def _check_rig(rig: jf.Rig | None, model: jf.Model) -> None:
+    """Refuse to write ``model`` as the model of ``rig`` (None: the default preset) unless it is (``PLANT_RTOL``)."""
+    arrays = {n: np.asarray(getattr(model, n), float) for n in _MODEL_FIELDS}
+    try:
+        if rig is None:
+            _check_model_of_plant(arrays, jf.Rig.paper(model.n_modes, _n_elements(model)), "the default preset")
+        else:
+            _check_model_of_plant(arrays, rig, "the rig")
+    except ValueError as exc:
+        fix = "" if rig is not None else " (write_controller(..., rig=...) records the rig it was built from)"
+        preset = "this rig" if rig else "the default preset"
+        raise ValueError(f"rig: the model was not built from {preset}{fix}: {exc}") from None
+
+
+def _check_model_of_plant(arrays: dict[str, np.ndarray], rig: jf.Rig, source: str) -> None:
+    """Refuse ``arrays`` (``model.arrays``, what simulate runs) unless they are ``rig``'s model (what the Monte
+    Carlo samples around and the truth plant is built from) to ``PLANT_RTOL``, naming the first entry that differs."""
     built = rig.model()
-    if built.n_modes != model.n_modes or not np.allclose(np.asarray(built.A), np.asarray(model.A), rtol=1e-9, atol=0):
-        raise ValueError("rig: the model was not built from this rig (jf.Rig.model())")
+    dtype = np.asarray(built.A).dtype
+    rtol = PLANT_RTOL if dtype == np.float64 else 1e3 * float(np.finfo(dtype).eps)
+    for name in _MODEL_FIELDS:
+        given, runs = arrays[name], np.asarray(getattr(built, name), float)
+        if given.shape != runs.shape:
+            raise ValueError(
+                f"model.arrays.{name} has shape {given.shape}, {source} gives {runs.shape} ({rig.n_modes} modes, "
+                f"{rig.n_patches} patches, {rig.n_elements} elements): the model arrays must be the model of the plant"
+            )
+        scale = np.maximum(np.abs(given), np.abs(runs))
+        bad = ~(np.abs(given - runs) <= rtol * scale + 1e-3 * rtol * np.max(np.abs(runs), initial=0.0))
+        if np.any(bad):
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            g, r = float(given[idx]), float(runs[idx])
+            raise ValueError(
+                f"model.arrays.{name}{''.join(f'[{i}]' for i in idx)} is {g!r}, {source} gives {r!r} (relative "
+                f"difference {abs(g - r) / max(abs(g), abs(r)):.3g}, more than {rtol:g}): the model arrays must be the "
+                "model of the plant (jf.Rig.from_table(plant).model()); correct the entry or the plant table"
+            )
 
 
 def write_controller(
@@ -325,10 +412,9 @@ def write_controller(
     reference: Any = None,
     *,
     rig: jf.Rig | None = None,
-    **extra: Any,
 ) -> None:
     """Write ``controller.json`` atomically (``rig``: see ``controller_record``)."""
-    jf.io.atomic_write_json(path, controller_record(problem, controller, reference, rig=rig, **extra))
+    jf.io.atomic_write_json(path, controller_record(problem, controller, reference, rig=rig))
 
 
 def _show(value: Any, limit: int = 80) -> str:
@@ -383,11 +469,30 @@ def _number(name: str, value: Any, lo: float, hi: float, unit: str, *, hi_open: 
     return v
 
 
-def _section(record: dict, key: str) -> dict:
-    value = record[key]
+def _req(section: dict, key: str, where: str = "") -> Any:
+    """``section[key]``; raise naming the entry (``where``: the section's own name, "" at the top) if it lacks it."""
+    if key not in section:
+        raise ValueError(f"{where or 'controller.json'} lacks key {key!r}")
+    return section[key]
+
+
+def _section(record: dict, key: str, where: str = "") -> dict:
+    value = _req(record, key, where)
     if not isinstance(value, dict):
-        raise ValueError(f"{key} must be a JSON object, got {_show(value)} ({_kind_of(value)})")
+        raise ValueError(f"{_at(where, key)} must be a JSON object, got {_show(value)} ({_kind_of(value)})")
     return value
+
+
+def _at(where: str, key: Any) -> str:
+    return f"{where}[{key}]" if isinstance(key, int) else f"{where}.{key}" if where else str(key)
+
+
+def _scalar(name: str, value: Any) -> float:
+    """One finite JSON number (not a list), named ``name`` when it is not."""
+    arr = _numbers(name, value)
+    if arr.ndim:
+        raise ValueError(f"{name} must be one JSON number, got {_show(value)} ({_kind_of(value)})")
+    return float(arr)
 
 
 def _input_names(n_inputs: int) -> list[str]:
@@ -484,26 +589,25 @@ def _check_sections(record: dict, controller: Any, model: jf.Model, name: str) -
 def _reference_from(report: dict, model: jf.Model) -> jf.Reference:
     if not isinstance(report, dict):
         raise ValueError(f"reference must be a JSON object, got {_show(report)} ({_kind_of(report)})")
-    kind = report.get("kind")
+    kind = _req(report, "kind", "reference")
     dtype = jnp.result_type(model.A)
 
     def num(key: str, section: dict = report, where: str = "reference") -> Any:
-        return _numbers(f"{where}.{key}", section[key])
+        return _numbers(f"{where}.{key}", _req(section, key, where))
 
+    if kind not in ("step", "quintic", "zv", "zvd"):
+        raise ValueError(f"reference.kind must be one of 'step', 'quintic', 'zv' or 'zvd', got {_show(kind)}")
     y = jnp.asarray(num("y_final_m"), dtype=dtype)
     if kind == "step":
         return jf.Setpoint(y)
-    if kind not in ("quintic", "zv", "zvd"):
-        raise ValueError(f"controller.json: unknown reference kind {kind!r}")
-    start = None if report.get("y_start_m") is None else num("y_start_m")
-    t0 = num("t0_s") if "t0_s" in report else 0.0
-    base = jf.QuinticSlew.create(y, float(num("duration_s")), start=start, t0=float(t0))
+    start = num("y_start_m")
+    t0 = _scalar("reference.t0_s", _req(report, "t0_s", "reference"))
+    duration = _scalar("reference.duration_s", _req(report, "duration_s", "reference"))
+    base = jf.QuinticSlew.create(y, duration, start=start, t0=t0)
     if kind == "quintic":
         return base
-    sh = report["shaper"]
-    if not isinstance(sh, dict):
-        raise ValueError(f"reference.shaper must be a JSON object, got {_show(sh)} ({_kind_of(sh)})")
-    omega, xi = (float(num(k, sh, "reference.shaper")) for k in ("omega_rad_s", "xi"))
+    sh = _section(report, "shaper", "reference")
+    omega, xi = (_scalar(f"reference.shaper.{k}", _req(sh, k, "reference.shaper")) for k in ("omega_rad_s", "xi"))
     return jf.ShapedSlew.create(base, omega, xi, kind=kind)
 
 
@@ -548,93 +652,236 @@ class LoadedController:
 
 
 def read_controller(path: str | pathlib.Path) -> LoadedController:
-    """Read a ``controller.json`` back into the jaxflex controller it was written from.
+    """Read a ``controller.json`` back into the jaxflex controller it was written from: the one set of checks
+    of a controller file, shared by every command that reads one (``simulate``, ``montecarlo --controller``,
+    ``validate``).
 
-    Raises ``ValueError`` naming the file and the problem for a file that is missing, not
-    JSON, of another format, or whose fields do not fit the structure; for a number that is
-    not a finite JSON number (a string, a boolean, NaN) or out of range (``dt``, ``t_final``,
-    ``u_limit_V``: exactly one per input); and for ``gains`` or ``law`` that disagree with
-    ``fields`` (what jaxflex runs) by more than ``AGREE_RTOL``.
+    Raises ``ValueError`` naming the file and the entry for a file that is missing, not a regular file, too
+    large (``jf.io.MAX_INPUT_BYTES``), not JSON (nested too deep, a key named twice: ``jf.io.parse_json``), of
+    another format, or whose fields do not fit the structure; for a key missing or unknown (every section,
+    ``SECTIONS``, is required: a misspelt or left-out key never falls back to a default); for a number that is
+    not a finite JSON number (a string, a boolean, NaN) or out of range (``dt``, ``t_final``, ``u_limit_V``:
+    exactly one per input); for ``switching`` other than one of ``jf.SWITCHING`` (null for the LQR); for
+    ``model.arrays`` that are not the model of ``plant`` (null: the default preset) to ``PLANT_RTOL``, since
+    ``simulate`` runs the arrays and ``montecarlo`` samples around the plant; and for any other entry that
+    disagrees with what jaxflex computes from the rest of the file (``gains`` and ``law`` with ``fields``, ω and
+    ``phi_tip`` with the arrays, the sensors' C_y, the shaper's impulses, ...) by more than ``AGREE_RTOL``.
     """
+    if not str(path):  # (pathlib.Path("") is the current folder)
+        raise ValueError("--controller is empty: give a controller.json")
     path = pathlib.Path(path)
+    label = f"--controller {path}"
+    data = jf.io.read_bytes(path, label)
     try:
-        record = json.loads(path.read_bytes().decode("utf-8"))
-    except OSError as exc:
-        raise ValueError(f"--controller {path}: cannot read it ({exc.strerror})") from None
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ValueError(f"--controller {path}: not UTF-8 text (byte {exc.start}): give a controller.json") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--controller {path}: not JSON ({exc})") from None
+        raise ValueError(f"{label}: not UTF-8 text (byte {exc.start}): give a controller.json") from None
+    record = jf.io.parse_json(text, label)
     if not isinstance(record, dict) or record.get("format") != FORMAT:
         got = record.get("format") if isinstance(record, dict) else type(record).__name__
-        raise ValueError(f"--controller {path}: expected format {FORMAT!r}, got {got!r}")
+        raise ValueError(f"{label}: expected format {FORMAT!r}, got {got!r}")
     try:
-        name = record["structure"]
-        if name not in STRUCTURES:
-            raise ValueError(f"structure must be one of {STRUCTURES}, got {name!r}")
-        arrays = _section(_section(record, "model"), "arrays")
-        names = [f.name for f in dataclasses.fields(jf.Model)]
-        missing = [n for n in names if n not in arrays]
-        if missing:
-            raise ValueError(f"model.arrays lacks {', '.join(missing)}")
-        dtype = jnp.result_type(float)
-        model = jf.Model(**{n: jnp.asarray(_numbers(f"model.arrays.{n}", arrays[n]), dtype=dtype) for n in names})
-        dt, t_final, u_limit, saturate = _run_settings(record, model)
-        switching = record.get("switching") or "tanh"
-        implementation, truth_spec = implementation_from(record, model)
-        truth_modes, motor = truth_spec if isinstance(truth_spec, tuple) else (truth_spec, None)
-        if isinstance(implementation, jf.Sampled):
-            implementation.substeps(dt)
-        template = build_structure(name, model, None, switching, dt=dt, implementation=implementation)
-        template = _estimator_as_recorded(template, record, model, implementation)
-        fields = _section(record, "fields")
-        leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
-        new = []
-        for p, leaf in leaves:
-            key = _key(p)
-            if key not in fields:
-                raise ValueError(f"fields lacks {key!r}, which the {name} controller in this loop holds")
-            value = jnp.asarray(_numbers(f"fields.{key}", fields[key]), dtype=leaf.dtype)
-            if value.shape != leaf.shape:
-                raise ValueError(f"fields.{key} must have shape {leaf.shape}, got {value.shape}")
-            new.append(value)
-        controller = jax.tree_util.tree_unflatten(treedef, new)
-        controller.validate(model)
-        if isinstance(controller, jf.OutputFeedback):
-            try:
-                controller.check_loop(implementation)
-            except ValueError as exc:
-                raise ValueError(f"fields and implementation disagree: {exc}") from None
-        _check_sections(record, controller, model, name)
-        reference = _reference_from(record["reference"], model)
-        reference.validate(model.n_outputs)
-        plant = record.get("plant")
-        rig = None if plant is None else jf.Rig.from_table(plant)
-        if rig is not None:
-            try:
-                _check_rig(rig, model)
-            except ValueError:
-                raise ValueError("plant and model.arrays disagree (the model was not built from the plant)") from None
-        loaded = LoadedController(
-            controller=controller,
-            reference=reference,
-            model=model,
-            structure=name,
-            dt=dt,
-            t_final=t_final,
-            u_limit_V=u_limit,
-            saturate=saturate,
-            record=record,
-            rig=rig,
-            implementation=implementation,
-            truth_modes=truth_modes,
-            motor=motor,
-        )
-    except KeyError as exc:
-        raise ValueError(f"--controller {path}: missing key {exc}") from None
+        loaded = _load(record)
+        _check_record(record, loaded)
+    except KeyError as exc:  # (every key is looked up with _req: a slip of ours still names the key)
+        raise ValueError(f"{label}: missing key {exc}") from None
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"--controller {path}: {exc}") from None
+        raise ValueError(f"{label}: {exc}") from None
     return loaded
+
+
+def _load(record: dict) -> LoadedController:
+    unknown = [k for k in record if k not in SECTIONS]
+    if unknown:
+        raise ValueError(
+            f"unknown key {unknown[0]!r} (a controller.json holds {', '.join(SECTIONS)}): remove it or correct its "
+            "spelling"
+        )
+    missing = [k for k in SECTIONS if k not in record]
+    if missing:
+        raise ValueError(f"controller.json lacks key {missing[0]!r} (it holds {', '.join(SECTIONS)})")
+    name = record["structure"]
+    if not isinstance(name, str) or name not in STRUCTURES:
+        raise ValueError(f"structure must be one of {STRUCTURES}, got {_show(name)}")
+    model = _model_of(record)
+    dt, t_final, u_limit, saturate = _run_settings(record, model)
+    switching = record["switching"]
+    if name == "lqr":
+        if switching is not None:
+            raise ValueError(f"switching must be null for the lqr structure (it has none), got {_show(switching)}")
+        switching = "tanh"  # (build_structure's argument, unused by the LQR)
+    elif not isinstance(switching, str) or switching not in jf.SWITCHING:
+        raise ValueError(
+            f"switching must be one of {', '.join(map(repr, jf.SWITCHING))} for the {name} structure, got "
+            f"{_show(switching)} ({_kind_of(switching)})"
+        )
+    implementation, truth_spec = implementation_from(record, model)
+    truth_modes, motor = truth_spec if isinstance(truth_spec, tuple) else (truth_spec, None)
+    if isinstance(implementation, jf.Sampled):
+        implementation.substeps(dt)
+    template = build_structure(name, model, None, switching, dt=dt, implementation=implementation)
+    template = _estimator_as_recorded(template, record, model, implementation)
+    fields = _section(record, "fields")
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    new = []
+    for p, leaf in leaves:
+        key = _key(p)
+        if key not in fields:
+            raise ValueError(f"fields lacks {key!r}, which the {name} controller in this loop holds")
+        value = jnp.asarray(_numbers(f"fields.{key}", fields[key]), dtype=leaf.dtype)
+        if value.shape != leaf.shape:
+            raise ValueError(f"fields.{key} must have shape {leaf.shape}, got {value.shape}")
+        new.append(value)
+    controller = jax.tree_util.tree_unflatten(treedef, new)
+    controller.validate(model)
+    if isinstance(controller, jf.OutputFeedback):
+        try:
+            controller.check_loop(implementation)
+        except ValueError as exc:
+            raise ValueError(f"fields and implementation disagree: {exc}") from None
+    _check_sections(record, controller, model, name)
+    reference = _reference_from(record["reference"], model)
+    reference.validate(model.n_outputs)
+    return LoadedController(
+        controller=controller,
+        reference=reference,
+        model=model,
+        structure=name,
+        dt=dt,
+        t_final=t_final,
+        u_limit_V=u_limit,
+        saturate=saturate,
+        record=record,
+        rig=None if record["plant"] is None else jf.Rig.from_table(record["plant"]),
+        implementation=implementation,
+        truth_modes=truth_modes,
+        motor=motor,
+    )
+
+
+def _count(name: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ValueError(f"{name} must be an integer from {lo} to {hi}, got {_show(value)} ({_kind_of(value)})")
+    return value
+
+
+def _model_of(record: dict) -> jf.Model:
+    """The nominal model of ``model.arrays``, checked to be the model of ``plant`` (null: the default preset)."""
+    from jaxflex.plant._model import MAX_ELEMENTS
+    from jaxflex.plant._rig import MODES_RANGE
+
+    section = _section(record, "model")
+    n_modes = _count("model.n_modes", _req(section, "n_modes", "model"), *MODES_RANGE)
+    n_elements = _count("model.n_elements", _req(section, "n_elements", "model"), max(4, 2 * n_modes), MAX_ELEMENTS)
+    arrays = _section(section, "arrays", "model")
+    unknown = [k for k in arrays if k not in _MODEL_FIELDS]
+    if unknown:
+        raise ValueError(
+            f"unknown key model.arrays.{unknown[0]} (model.arrays holds {', '.join(_MODEL_FIELDS)}): remove it or "
+            "correct its spelling"
+        )
+    missing = [n for n in _MODEL_FIELDS if n not in arrays]
+    if missing:
+        raise ValueError(f"model.arrays lacks {', '.join(missing)}")
+    given = {n: _numbers(f"model.arrays.{n}", arrays[n]) for n in _MODEL_FIELDS}
+    plant = record["plant"]
+    if plant is None:  # a file written without a rig: the default preset, which montecarlo samples around
+        rig, source = jf.Rig.paper(n_modes, n_elements), "the default preset (plant is null)"
+    else:
+        rig, source = jf.Rig.from_table(plant), "the plant table"
+        for key, value, own in (("n_modes", n_modes, rig.n_modes), ("n_elements", n_elements, rig.n_elements)):
+            if value != own:
+                raise ValueError(f"model.{key} is {value}, plant.{key} is {own}: the model must be the plant's")
+    _check_model_of_plant(given, rig, source)
+    dtype = jnp.result_type(float)
+    return jf.Model(**{n: jnp.asarray(given[n], dtype=dtype) for n in _MODEL_FIELDS})
+
+
+#: What each entry that jaxflex computes from the rest of the file is computed from (the first prefix that fits).
+_SOURCES = (
+    ("phi_tip", "model.arrays.phi_tip"),
+    ("model.omega_rad_s", "model.arrays.omega"),
+    ("state_order", "the model's modes"),
+    ("law", "fields, which jaxflex runs"),
+    ("gains", "fields.gains, which jaxflex runs"),
+    ("switching", "the structure"),
+    ("reference.shaper", "reference.shaper.omega_rad_s and xi"),
+    ("reference.base", "reference.kind"),
+    ("implementation.sensors.C_y", "the sensors of implementation.sensors on model.arrays"),
+    ("implementation.sensors.measurements", "implementation.sensors"),
+    ("implementation.estimator", "fields.estimator, which jaxflex runs"),
+    ("implementation.initial_commands_V", "implementation.delay_samples and the inputs"),
+)
+
+
+def _source(where: str) -> str:
+    for prefix, source in _SOURCES:
+        if where == prefix or where.startswith((prefix + ".", prefix + "[")):
+            return source
+    return "the rest of the file"
+
+
+def _check_record(record: dict, loaded: LoadedController) -> None:
+    """Refuse any entry of ``record`` that is not what jaxflex writes for the controller it has read from it:
+    an unknown or missing key at any depth, and every value (``plant`` apart: ``Rig.from_table`` checks it)."""
+    expected = _document(
+        loaded.model,
+        loaded.controller,
+        loaded.reference,
+        limits=list(loaded.u_limit_V),
+        dt=loaded.dt,
+        t_final=loaded.t_final,
+        saturate=loaded.saturate,
+        implementation=_implementation_section(
+            loaded.implementation, loaded.model, loaded.controller, loaded.truth_modes, loaded.motor
+        ),
+        rig=None,
+    )
+    _compare(record, expected, "")
+
+
+def _compare(given: Any, expected: Any, where: str) -> None:
+    name = where or "controller.json"
+    if isinstance(expected, dict):
+        if not isinstance(given, dict):
+            raise ValueError(f"{name} must be a JSON object, got {_show(given)} ({_kind_of(given)})")
+        unknown = [k for k in given if k not in expected]
+        if unknown:
+            raise ValueError(
+                f"unknown key {_at(where, unknown[0])} ({name} holds {', '.join(expected)} here): remove it or "
+                "correct its spelling"
+            )
+        for key, value in expected.items():
+            sub = _at(where, key)
+            if sub == "plant" or (sub in ("gains", "law") and given.get(key, 0) is None):  # (null: not written)
+                continue
+            _compare(_req(given, key, where), value, sub)
+        return
+    numeric = isinstance(expected, (int, float)) and not isinstance(expected, bool)
+    if isinstance(expected, list):
+        flat = np.asarray(expected, dtype=object).ravel().tolist() if expected else []
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in flat)
+    if isinstance(expected, int) and numeric:  # (a count: exactly)
+        if isinstance(given, bool) or not isinstance(given, int) or given != expected:
+            raise ValueError(f"{name} must be {expected} (from {_source(where)}), got {_show(given)}")
+        return
+    if not numeric:  # strings, booleans, null and lists of strings: exactly
+        if type(given) is not type(expected) or given != expected:
+            raise ValueError(f"{name} must be {_show(expected)} (from {_source(where)}), got {_show(given)}")
+        return
+    g, e = _numbers(name, given), np.asarray(expected, dtype=float)
+    if g.shape != e.shape:
+        raise ValueError(f"{name} has shape {g.shape}; from {_source(where)} it has {e.shape}: they must agree")
+    scale = np.maximum(np.abs(g), np.abs(e))
+    bad = np.abs(g - e) > AGREE_RTOL * scale + 1e-15 * np.max(np.abs(e), initial=0.0)
+    if np.any(bad):
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        gv, ev = float(g[idx]), float(e[idx])
+        raise ValueError(
+            f"{name}{''.join(f'[{i}]' for i in idx)} = {gv!r} disagrees with {ev!r}, what jaxflex computes from "
+            f"{_source(where)} (relative difference {abs(gv - ev) / max(abs(gv), abs(ev)):.3g}, more than "
+            f"{AGREE_RTOL:g}): make the two agree"
+        )
 
 
 def simulate_loaded(loaded: LoadedController, *, plant: jf.Model | None = None) -> jf.Trajectory:

@@ -256,7 +256,10 @@ class Rig:
         or has no ``[plant]`` table (``allow_missing``: the default preset then), and naming
         the key for an invalid value.
         """
+        if not str(path):  # (pathlib.Path("") is the current folder)
+            raise ValueError("rig file name is empty: give a TOML file")
         path = pathlib.Path(path)
+        # A regular file of at most io.MAX_INPUT_BYTES (a FIFO or a device is refused before it is read).
         text = io.read_text(path, f"rig file {path}")
         try:
             doc = tomllib.loads(text)
