@@ -172,6 +172,16 @@ def test_tune_refuses_to_replace_a_checkpoint_without_overwrite(problem, tmp_pat
     assert (tmp_path / "checkpoint.json").read_bytes() == text
 
 
+def test_a_fifo_as_checkpoint_is_refused_without_hanging(capsys, tmp_path, cfg):
+    out = tmp_path / "out"
+    out.mkdir()
+    os.mkfifo(out / "checkpoint.json")
+    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", out, "--quiet"])
+    assert rc == 2 and "holds the checkpoint of an earlier tune (checkpoint.json, unreadable)" in _last_line(err)
+    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", out, "--quiet", "--resume"])
+    assert rc == 2 and "checkpoint.json is not a jaxflex tune checkpoint (not a regular file)" in _last_line(err)
+
+
 # --- one run per output folder ----------------------------------------------------------------
 
 

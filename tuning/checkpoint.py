@@ -285,10 +285,17 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"cannot write {type(obj).__name__} as JSON")
 
 
+MAX_BYTES = 64 * 2**20  # the largest checkpoint.json read (one is ~10 kB: the history is beside it)
+
+
 def peek(path: str | os.PathLike) -> dict | None:
-    """``checkpoint.json``'s top level if it is a readable JSON object, else None (for messages)."""
+    """``checkpoint.json``'s top level if it is a readable JSON object, else None (for messages; a FIFO,
+    a device or a file over ``MAX_BYTES`` is not read)."""
+    path = pathlib.Path(path)
     try:
-        data = json.loads(pathlib.Path(path).read_bytes().decode("utf-8"))
+        if not path.is_file() or path.stat().st_size > MAX_BYTES:
+            return None
+        data = json.loads(path.read_bytes().decode("utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return None
     return data if isinstance(data, dict) else None
@@ -406,6 +413,9 @@ class Checkpointer:
             raise ValueError(f"--resume: no checkpoint at {path}")
         if not path.is_file():
             raise ValueError(f"{path} is not a jaxflex tune checkpoint (not a regular file); {FIX}")
+        if path.stat().st_size > MAX_BYTES:
+            size = path.stat().st_size
+            raise ValueError(f"{path} is not a jaxflex tune checkpoint ({size} bytes, over {MAX_BYTES}); {FIX}")
         try:
             data = json.loads(path.read_bytes().decode("utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
