@@ -260,7 +260,7 @@ def test_tune_eps_on_a_slew_job_says_it_changes_nothing(capsys, tune_dir, tmp_pa
     out = tmp_path / "out"
     rc, text, err = _run(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--quiet", "--tune-eps"])
     assert rc == 0, err
-    assert "note: --tune-eps changes nothing here: the collocated controller's space on a quintic reference" in text
+    assert "note: --tune-eps changes nothing here: the collocated controller's space on a step reference" in text
     tuned = json.loads((out / "summary.json").read_text())["tuned"]
     assert tuned == json.loads((tune_dir / "out" / "summary.json").read_text())["tuned"]
     # The LQR has no switching rate at all.
