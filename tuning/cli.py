@@ -28,6 +28,7 @@ import csv
 import io as _io
 import json
 import pathlib
+import sys
 import time
 
 import numpy as np
@@ -218,8 +219,6 @@ _DIFFERENTIATED = {"forward": "forward sensitivities", "reverse": "reverse pass"
 
 
 def _run_tune(args: argparse.Namespace) -> int:
-    import sys
-
     t0 = time.perf_counter()
     _check_robust_args(args)
     if args.resume and args.overwrite:
@@ -356,7 +355,17 @@ def _run_tune(args: argparse.Namespace) -> int:
         },
     }
     jf.io.atomic_write_json(out / "summary.json", summary)  # before the plots: a plot that fails loses nothing
-    written = ["summary.json", "controller.json", "history.json"]
+    written = ["summary.json", "controller.json", "history.json", *_draw(args, out, problem, columns, result)]
+    summary["wall_time_s"] = t_setup + s["wall_time_s"] + (time.perf_counter() - t_after)
+    summary["timing_s"]["outputs"] = time.perf_counter() - t_after
+    jf.io.atomic_write_json(out / "summary.json", summary)
+    print(f"wrote {out}/{', '.join(written)} ({summary['wall_time_s']:.1f} s)")
+    return _early_stop(result, s["iterations"], kwargs)
+
+
+def _draw(args: argparse.Namespace, out: pathlib.Path, problem, columns: dict, result) -> list[str]:
+    """Draw a tune's figures (none with --no-plots), after its numbers are written: a figure that cannot be
+    drawn is a warning and loses nothing. The names of those written."""
     plots = {
         "response.png": lambda path: plot_response(problem, columns, path),
         "cost_history.png": lambda path: plot_history(result.history, path, problem.limits),
@@ -367,19 +376,20 @@ def _run_tune(args: argparse.Namespace) -> int:
             written.append(name)
         except Exception as exc:  # the numbers are written; a figure that cannot be drawn is a warning
             print(f"jaxflex tune: warning: could not draw {out / name} ({type(exc).__name__}: {exc})", file=sys.stderr)
-    summary["wall_time_s"] = t_setup + s["wall_time_s"] + (time.perf_counter() - t_after)
-    summary["timing_s"]["outputs"] = time.perf_counter() - t_after
-    jf.io.atomic_write_json(out / "summary.json", summary)
-    print(f"wrote {out}/{', '.join(written)} ({summary['wall_time_s']:.1f} s)")
-    if result.stopped != "iterations":  # an early stop is no finished run: say why, exit 3
-        print(
-            f"jaxflex tune: stopped early at iteration {s['iterations']} of {kwargs['iterations']}: "
-            f"{kwargs['max_retries'] + 1} steps in a row were rejected (a non-finite cost or gradient; "
-            f"tuner.max_retries = {kwargs['max_retries']}); the outputs hold the best point so far (exit 3)",
-            file=sys.stderr,
-        )
-        return 3
-    return 0
+    return written
+
+
+def _early_stop(result, iterations: int, kwargs: dict) -> int:
+    """0, or for a run that stopped early (not a finished run) its reason on stderr and exit code 3."""
+    if result.stopped == "iterations":
+        return 0
+    print(
+        f"jaxflex tune: stopped early at iteration {iterations} of {kwargs['iterations']}: "
+        f"{kwargs['max_retries'] + 1} steps in a row were rejected (a non-finite cost or gradient; "
+        f"tuner.max_retries = {kwargs['max_retries']}); the outputs hold the best point so far (exit 3)",
+        file=sys.stderr,
+    )
+    return 3
 
 
 def _max_rate(controller) -> float:
@@ -457,8 +467,6 @@ def _run_robust(
     )
     at_bounds = result.at_bounds()
     _print_at_bounds(at_bounds, problem, bool(job and job.get("paper_job")), "robust-tuned ")
-    plot_response(problem, columns, out / "response.png")
-    plot_history(result.history, out / "cost_history.png", problem.limits)
     jf.io.atomic_write_json(out / "history.json", {**_history_record(result, s), "nominal_history": nominal.history})
     write_controller(out / "controller.json", problem, result.controller, result.reference, rig=cfg["rig"])
     summary = {
@@ -491,10 +499,10 @@ def _run_robust(
         "holdout_pass_rate": {name: holdout[name]["pass_rate"] for name in names},
         "wall_time_s": time.perf_counter() - t0,
     }
-    jf.io.atomic_write_json(out / "summary.json", summary)
-    print(f"wrote {out}/summary.json, controller.json, history.json, response.png, cost_history.png "
-          f"({summary['wall_time_s']:.1f} s)")  # fmt: skip
-    return 0
+    jf.io.atomic_write_json(out / "summary.json", summary)  # before the plots: a plot that fails loses nothing
+    written = ["summary.json", "controller.json", "history.json", *_draw(args, out, problem, columns, result)]
+    print(f"wrote {out}/{', '.join(written)} ({time.perf_counter() - t0:.1f} s)")
+    return _early_stop(result, s["iterations"], kwargs)
 
 
 def _axis(spec: str, controller, option: str = "sweep axis") -> tuple[str, np.ndarray]:
@@ -720,6 +728,7 @@ def register(subparsers) -> None:
         "every RK4 stage on the exact state of the 2-mode model; the paper's job always)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-plots", action="store_true", help="write the numbers only (no response.png, cost_history.png)")
     r = p.add_argument_group("robust tuning")
     r.add_argument(
         "--robust",
