@@ -178,6 +178,17 @@ def test_the_writer_refuses_a_model_that_is_not_its_rigs(problem):
     assert not pathlib.Path("unused.json").exists()
 
 
+def test_simulate_refuses_a_slew_that_ends_after_the_horizon_as_montecarlo_does(files, tmp_path, capsys):
+    # Before: simulate ran it (and said "passes the spec" with the joint barely moved); montecarlo refused it.
+    path = _edited(files, tmp_path, "plant", _set("reference", "duration_s", 50.0))
+    for command, extra in (("simulate", []), ("simulate", ["--t-final", "1.0"]), ("montecarlo", ["--samples", "2"])):
+        rc, _, err = _run(capsys, [command, "--controller", path, "--out", tmp_path / "out", *extra])
+        line = _one_line_error(err, command)
+        assert rc == 2 and "the reference ends at t = 50 s" in line and "after the horizon t_final = 1" in line, line
+        assert ("--t-final = 1 s" in line) == bool(extra) or command == "montecarlo"
+    assert not (tmp_path / "out").exists()
+
+
 # --- defect 8: duplicate keys, unknown keys, switching ----------------------------------------------------
 
 

@@ -314,7 +314,7 @@ def test_integer_options_say_what_they_expected(capsys, tmp_path):
 
 # --- property: every command ends with exit 0 or with exit 2 and a message naming the cause -----
 
-from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 # Values that no numeric option takes, and what a count takes that a float does not.
@@ -483,3 +483,186 @@ def test_every_config_value_is_used_or_refused_by_name(capsys, tmp_path_factory,
     argv += SWEEP_GRID if command == "sweep" else ["--quiet"]
     rc, out, err = _run(capsys, argv)
     _check_outcome(rc, out, err, (key, name, f"[{table}]"), (argv, cfg.read_text()))
+
+
+# --- property: a hand-edited controller.json is run or refused by name, the same way by every command ---
+
+_ARRAYS = [("model", "arrays", "B"), ("model", "arrays", "M"), ("model", "arrays", "omega"),
+           ("model", "arrays", "phi_tip"), ("model", "omega_rad_s"), ("phi_tip",),
+           ("implementation", "sensors", "C_y")]  # fmt: skip
+_GAIN_ENTRIES = [("fields", "law.gains.lam"), ("fields", "law.gains.k"), ("fields", "law.gains.eps"),
+                 ("gains", "lam"), ("gains", "k"), ("fields", "estimator.cutoff")]  # fmt: skip
+_GAIN_VALUES = [float("nan"), -5.0, 0.0, [5.0, 5.0], "5.0", None, float("inf")]
+_UNKNOWN_IN = [(), ("reference",), ("implementation",), ("model",), ("model", "arrays"), ("fields",), ("gains",),
+               ("implementation", "sensors"), ("implementation", "estimator"), ("plant",), ("units",)]  # fmt: skip
+_WRONG_TYPES = {
+    "dt": ["5e-4", [5e-4], True, {}],
+    "t_final": ["0.05", None, [0.05]],
+    "saturate": ["false", 0, None],
+    "u_limit_V": ["10", [10, 200], {"motor": 10}],
+    "structure": [3, "Collocated", None],
+    "reference": [[], "step", None],
+    "implementation": ["sampled", None, []],
+    "model": [[], None],
+    "fields": [None, []],
+    "plant": [[], "paper", 1],
+}
+_DUPLICATES = {"switching": "sign", "dt": 1e-3, "t_final": 0.1, "saturate": True, "structure": "partial",
+               "u_limit_V": [5, 100, 100], "reference": {}}  # fmt: skip
+_DELETABLE = [
+    ("switching",), ("saturate",), ("implementation",), ("plant",), ("fields",), ("reference", "kind"),
+    ("model", "n_modes"), ("model", "arrays", "B"), ("implementation", "period_s"), ("implementation", "sensors"),
+    ("implementation", "sensors", "tachometer"), ("fields", "law.gains.k"), ("gains", "eps"), ("units", "u"),
+    ("implementation", "estimator", "filter_a"), ("law", "G"),
+]  # fmt: skip
+
+
+def _node(record, keys):
+    for k in keys:
+        record = record[k]
+    return record
+
+
+@st.composite
+def controller_edits(draw):
+    """An edit of a controller.json, as (kind, where, value): see ``_edited_text``."""
+    kind = draw(st.sampled_from(["array", "gain", "duplicate", "unknown", "switching", "type", "horizon", "delete"]))
+    if kind == "array":
+        where = (draw(st.sampled_from(_ARRAYS)), draw(st.integers(0, 10**6)))
+        return kind, where, draw(st.sampled_from([2, -1, 1.001]))
+    if kind == "gain":
+        return kind, draw(st.sampled_from(_GAIN_ENTRIES)), draw(st.sampled_from(_GAIN_VALUES))
+    if kind == "duplicate":
+        return kind, draw(st.sampled_from(sorted(_DUPLICATES))), draw(st.booleans())
+    if kind == "unknown":
+        return kind, draw(st.sampled_from(_UNKNOWN_IN)), draw(st.sampled_from(["bogus_key", "switchng", "lamda"]))
+    if kind == "switching":
+        return kind, (), draw(st.sampled_from(["", False, None, 0, "TANH", "bogus", ["tanh"]]))
+    if kind == "type":
+        key = draw(st.sampled_from(sorted(_WRONG_TYPES)))
+        return kind, key, draw(st.sampled_from(_WRONG_TYPES[key]))
+    if kind == "horizon":
+        return kind, (), draw(st.sampled_from([50.0, 0.2, 1e6]))
+    return kind, draw(st.sampled_from(_DELETABLE)), None
+
+
+#: The edits a controller.json may take (the drawn ones are all refused: one valid edit, given below, is run by
+#: both commands, and each other switching function would compile both once more).
+_VALID_EDITS = (("switching", (), "sign"),)
+
+
+def _edited_text(record, case) -> tuple[str, tuple[str, ...]]:
+    """The text of ``record`` with the edit ``case`` applied, and the names a refusal of it may give."""
+    kind, where, value = case
+    if kind == "array":  # one non-zero entry scaled by ``value``
+        keys, pick = where
+        node = _node(record, keys[:-1])
+        flat = np.asarray(node[keys[-1]], dtype=float)
+        nonzero = np.flatnonzero(flat)
+        flat.flat[nonzero[pick % nonzero.size]] *= value
+        node[keys[-1]] = flat.tolist()
+        return json.dumps(record), (".".join(keys),)
+    if kind == "gain":
+        section, key = where
+        if isinstance(value, float) and key != "estimator.cutoff":
+            value = [value]
+        record[section][key] = value
+        return json.dumps(record), (key.split(".")[-1], f"{section}.{key}")
+    if kind == "duplicate":  # the key named twice: first with the file's own value or another one
+        first = record[where] if value else _DUPLICATES[where]
+        return "{" + f"{json.dumps(where)}: {json.dumps(first)}, " + json.dumps(record)[1:], (where,)
+    if kind == "unknown":
+        _node(record, where)[value] = 1.0
+        return json.dumps(record), (value,)
+    if kind == "switching":
+        record["switching"] = value
+        return json.dumps(record), ("switching",)
+    if kind == "type":
+        record[where] = value
+        return json.dumps(record), (where,)
+    if kind == "horizon":  # a slew of ``value`` s on the file's horizon
+        y = record["reference"]["y_final_m"]
+        record["reference"] = {"kind": "quintic", "y_start_m": [0.0] * len(y), "y_final_m": y, "duration_s": value,
+                               "t0_s": 0.0}  # fmt: skip
+        return json.dumps(record), ("reference", "duration", "t_final", "horizon")
+    del _node(record, where[:-1])[where[-1]]
+    return json.dumps(record), (where[-1], ".".join(where))
+
+
+@example(case=("array", (("model", "arrays", "B"), 0), 2))  # (issue 27: simulate ran it, montecarlo the plant)
+@example(case=("horizon", (), 50.0))  # (issue 27: "passes the spec" with the joint at 6.7e-5 m of its slew)
+@example(case=("switching", (), ""))
+@example(case=("switching", (), "sign"))  # (a valid edit: both run it)
+@settings(max_examples=14, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck))
+@given(case=controller_edits())
+def test_a_hand_edited_controller_json_runs_or_is_refused_by_name_alike(capsys, tune_dir, tmp_path_factory, case):
+    # simulate and montecarlo read one file through one set of checks: they run it or refuse it together
+    # (before, a doubled entry of model.arrays.B ran in simulate and was replaced by the plant in montecarlo).
+    tmp = tmp_path_factory.mktemp("edited")
+    text, names = _edited_text(json.loads((tune_dir / "out" / "controller.json").read_text()), case)
+    path = tmp / "controller.json"
+    path.write_text(text)
+    codes = {}
+    for command, extra in (("simulate", []), ("montecarlo", ["--samples", "2", "--no-progress"])):
+        argv = [command, "--controller", str(path), "--out", str(tmp / command), *extra]
+        rc, out, err = _run(capsys, argv)
+        _check_outcome(rc, out, err, (*names, "--controller"), (case, argv))
+        codes[command] = rc
+    assert codes["simulate"] == codes["montecarlo"] == (0 if case in _VALID_EDITS else 2), (case, codes)
+
+
+# --- property: a [plant] table is built or refused naming its key ------------------------------------------
+
+# Values for the plant keys (TOML), and patch layouts (r_s, r_e, sgn_zc): valid ones (the preset's, a bimorph:
+# two patches at one place on opposite faces, three patches) and invalid ones (overlapping on one face, off the
+# beam, reversed).
+PLANT_VALUES = {
+    "L": ["1e6", "0.0", "-1.0", "nan", "inf", '"1.1"', "[1.1]", "0.6", "2.5"],
+    "E": ["-7e10", "0.0", "1e30", "7e10", "true"],
+    "rho": ["0.0", "-1.0", "8000.0", "1e-30"],
+    "I": ["0.0", "1e-12", "[1e-8]"],
+    "J_m": ["0.0", "-0.004", "10.0"],
+    "B_m": ["-1.0", "0.0", "1e6"],
+    "k_m": ["0.0", "-1.0", "nan"],
+    "xi": ["[0.01]", "[0.01, 0.01, 0.01]", "-0.1", "0.0", "2.0", "[0.01, nan]"],
+    "n_modes": ["0", "5", "1", "2.5", "true", '"2"'],
+    "n_elements": ["3", "401", "1.5", "-40"],
+    "pzt_cross_stiffness": ["false", "1", '"yes"'],
+    "t_c": ["0.0", "[5e-4, -5e-4]", "0.5"],
+    "d31": ["0.0", "[1.75e-10]", "-1.75e-10"],
+    "bogus_key": ["1.0"],
+}
+PATCHES = {
+    "bimorph": ("[0.1, 0.1]", "[0.125, 0.125]", "[1, -1]"),
+    "overlapping": ("[0.1, 0.11]", "[0.125, 0.135]", "[1, 1]"),
+    "off the beam": ("[0.1, 1.0]", "[0.125, 1.2]", "[1, 1]"),
+    "reversed": ("[0.125, 0.15]", "[0.1, 0.175]", "[1, 1]"),
+    "three": ("[0.1, 0.3, 0.5]", "[0.125, 0.325, 0.525]", "[1, 1, 1]"),
+}
+
+
+@st.composite
+def plant_tables(draw):
+    """A [plant] table: one key's value, or a patch layout (``PATCHES``)."""
+    if draw(st.integers(0, 3)) == 0:
+        return "patches", draw(st.sampled_from(sorted(PATCHES)))
+    key = draw(st.sampled_from(sorted(PLANT_VALUES)))
+    return key, draw(st.sampled_from(PLANT_VALUES[key]))
+
+
+@example(case=("patches", "bimorph"))  # (issue 27: refused with "cannot be decoupled", naming no key)
+@example(case=("L", "1e6"))  # (the same, never naming L)
+@example(case=("patches", "overlapping"))
+@settings(max_examples=15, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck))
+@given(case=plant_tables())
+def test_every_plant_table_is_built_or_refused_naming_its_key(capsys, tmp_path_factory, case):
+    key, value = case
+    if key == "patches":
+        r_s, r_e, sgn = PATCHES[value]
+        body, names = f"r_s = {r_s}\nr_e = {r_e}\nsgn_zc = {sgn}\n", ("r_s", "r_e", "sgn_zc", "L")
+    else:
+        body, names = f"{key} = {value}\n", (key,)
+    cfg = tmp_path_factory.mktemp("rig") / "rig.toml"
+    cfg.write_text("[plant]\n" + body)
+    rc, out, err = _run(capsys, ["model", "--config", str(cfg)])
+    _check_outcome(rc, out, err, tuple(f"plant.{n}" for n in names), (case, body))

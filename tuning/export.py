@@ -972,6 +972,11 @@ def _run_simulate(args: Any) -> int:
                 f"dt = {loaded.dt:g} s, got {args.t_final!r}"
             )
         loaded = dataclasses.replace(loaded, t_final=float(args.t_final))
+    try:  # (montecarlo --controller refuses it too: problem.reference)
+        jf.references.check_horizon(loaded.reference, loaded.t_final)
+    except ValueError as exc:
+        horizon = "--t-final" if args.t_final is not None else f"t_final of {args.controller}"
+        raise ValueError(f"reference of {args.controller} ({horizon} = {loaded.t_final:g} s): {exc}") from None
     impl = loaded.implementation
     loop = (
         f"sampled every {impl.period * 1e3:g} ms with {impl.delay} sample(s) of delay"
