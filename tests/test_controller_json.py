@@ -234,14 +234,10 @@ def test_simulate_refuses_a_bad_t_final_with_exit_2(files, tmp_path, capsys, val
 
 
 def test_simulate_refuses_a_horizon_whose_trajectory_would_not_fit_in_memory(files, tmp_path, capsys, monkeypatch):
-    # 8 GiB of RAM: a 1e5 s run at the file's dt stores 2e8 samples (~30 GiB with its working copies).
-    import os
+    # 8 GiB free: a 1e5 s run at the file's dt stores 2e8 samples (~30 GiB with its working copies).
+    from tuning import memory
 
-    from tuning import export
-
-    sysconf = os.sysconf
-    pages = 8 * 2**30 // sysconf("SC_PAGE_SIZE")
-    monkeypatch.setattr(export.os, "sysconf", lambda name: pages if name == "SC_PHYS_PAGES" else sysconf(name))
+    monkeypatch.setattr(memory, "available_bytes", lambda: 8 * 2**30)
     out = tmp_path / "sim"
     argv = ["simulate", "--controller", files["collocated"][0], "--out", out, "--t-final", "1e5"]
     assert _cli(argv) == 2

@@ -276,6 +276,9 @@ def _run_tune(args: argparse.Namespace) -> int:
             )
     kwargs["space"] = None if paper else structure_space(problem, tune_eps=True)
     job = {"structure": structure, "reference": reference, "paper_job": paper}
+    from .memory import check_tune  # the run's memory, before it allocates
+
+    check_tune(problem, kwargs, robust=args.robust, chunk=args.chunk_size, holdout=args.holdout)
     if args.robust is not None:
         return _run_robust(args, cfg, problem, kwargs, t0, job)
     out = pathlib.Path(args.out)
@@ -582,6 +585,9 @@ def _run_sweep(args: argparse.Namespace) -> int:
             raise ValueError(f"--tuned {tuned_dir}: summary.json holds no tuned SMC gains ({exc})") from None
     out = pathlib.Path(args.out)
     n_pts = x[1].size * y[1].size
+    from .memory import check_sweep
+
+    check_sweep(problem, n_pts, args.chunk)
     print(f"jaxflex sweep: {x[0]} x {y[0]}, {n_pts} closed-loop simulations at dt {problem.dt:g} s")
     res = sweep(problem, base, x, y, chunk=args.chunk)
     t_sweep = time.perf_counter() - t0

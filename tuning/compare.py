@@ -96,7 +96,7 @@ def _mc_row(problem, controller, reference, samples, rig) -> dict[str, Any]:
         samples,
         p,
         progress=False,
-        batch_size=min(1024, int(np.shape(samples.tip_deflection)[0]) + 1),
+        batch_size=min(1024, len(samples) + 1),
         nominal_params=rig.params,
         pzt_cross_stiffness=rig.pzt_cross_stiffness,
     )
@@ -114,6 +114,35 @@ def _mc_row(problem, controller, reference, samples, rig) -> dict[str, Any]:
             res.summary["stats"][k]["p95"] for k in res.summary["stats"] if k.startswith("peak_voltage_")
         ],
     }
+
+
+def _check_memory(args: argparse.Namespace, rig: Any, rows: list[tuple[str, str]], uncertainty: Any) -> None:
+    """The largest row's runs, checked before the first row (``tuning.memory``): its tune (robust on ``--robust``
+    plants where ``--robust-best`` asks for it) and the Monte Carlo of ``--samples`` held-out plants."""
+    from . import memory
+    from .montecarlo.study import check_montecarlo, n_deviations
+    from .structures import SLEW_DT, TRUTH_MODES
+
+    modes = max(rig.n_modes, TRUTH_MODES if args.implementation == "sampled" else 0)
+    shape = memory.LoopShape(2 * (1 + modes), 1 + modes, rig.n_patches + 1)
+    paper = any(is_paper_job(*r) for r in rows)
+    slew = any(not is_paper_job(*r) for r in rows)
+    n = max(40_000 if paper else 1, round((args.t_final or SLEW_T_FINAL) / SLEW_DT) if slew else 1)
+    n_el = max(rig.n_elements, memory._min_elements(modes))
+    n_plants = args.robust if args.robust_best > 0 else 0
+    memory.check(
+        lambda r: memory.tune_bytes(shape, n, mode="reverse", n_params=0, sampled=True, n_plants=r, n_elements=n_el),
+        n_plants,
+        subject=f"robust tuning of the best rows on --robust {n_plants} plants",
+        param="--robust",
+        counts="every plant built at once (its FEM eigenproblem), then held",
+        lo=0,
+    )
+    n_dev = n_deviations(uncertainty, rig.params)
+    check_montecarlo(
+        shape, n, args.samples, min(1024, args.samples + 1), n_deviations=n_dev, n_elements=n_el,
+        names={"samples": "--samples", "batch": "its batch"},
+    )  # fmt: skip
 
 
 def _nominal(summary: dict) -> dict[str, Any]:
@@ -208,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .config import note_unused_sections
     from .export import write_controller
-    from .montecarlo import build_plants
+    from .montecarlo import SampleStream, build_plants
     from .report import closed_loop_bode, plot_trajectory
     from .sampling import sample
     from .structures import reference_report
@@ -235,7 +264,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_config(args.config)
         note_unused_sections(cfg, "compare", args.config)
         rig = cfg["rig"]
-    holdout = sample(jax.random.key(args.holdout_seed), args.samples, uncertainty, rig.params)
+    _check_memory(args, rig, rows_wanted, uncertainty)
+    # The held-out plants, drawn a batch at a time by each row's Monte Carlo (the same plants for every row).
+    holdout = SampleStream.create(jax.random.key(args.holdout_seed), args.samples, uncertainty, rig.params)
     model = rig.model()  # the nominal model of every row, built once
     n_steps_total = len(rows_wanted) + args.robust_best
     bar = jf.io.Progress(n_steps_total, "compare", stream=None if not args.quiet else io.StringIO())

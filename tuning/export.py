@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import pathlib
 from typing import Any
 
@@ -43,6 +42,7 @@ import numpy as np
 
 import jaxflex as jf
 
+from . import memory
 from .space import law_of
 from .structures import STRUCTURES, build_structure, reference_report
 
@@ -899,41 +899,6 @@ def simulate_loaded(loaded: LoadedController, *, plant: jf.Model | None = None) 
     )
 
 
-def _longest_horizon(dt: float) -> float:
-    """The longest horizon [s] at step ``dt``: ``T_FINAL_MAX``, or ``MAX_STEPS`` steps where that is shorter,
-    rounded down to a multiple of ``dt``."""
-    from jaxflex._integrate import MAX_STEPS
-
-    steps = T_FINAL_MAX / dt * (1 + 1e-12)  # (inf for a subnormal dt: MAX_STEPS then)
-    return (MAX_STEPS if steps >= MAX_STEPS else math.floor(steps)) * dt
-
-
-#: Memory of a stored trajectory while ``jaxflex simulate`` measures and writes it (the metrics'
-#: temporaries, the host copies, the file), as a multiple of the trajectory itself: peak RSS above the
-#: short run's measured 1.4x at 1000 s and 1.3x at 4000 s (dt = 0.5 ms); 2 leaves a margin.
-_WORKING_COPIES = 2
-
-
-def _check_memory(loaded: LoadedController, what: str) -> None:
-    """Refuse a run whose stored trajectory (every step) would not fit in half of this machine's
-    memory, naming the longest horizon that does (a horizon of 1e5 s at dt = 0.5 ms is 2e8 samples)."""
-    try:
-        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (AttributeError, ValueError, OSError):  # not a POSIX system: no check
-        return
-    model = loaded.model
-    per_sample = 8 * (1 + model.n_states + 2 * model.n_outputs + 2 * model.n_inputs)  # t, x, y, r, u, u_applied
-    n_saved = round(loaded.t_final / loaded.dt) + 1
-    need = _WORKING_COPIES * per_sample * n_saved
-    if need > ram / 2:
-        fits = math.floor((ram / 2) / (_WORKING_COPIES * per_sample)) - 1
-        raise ValueError(
-            f"{what} = {loaded.t_final:g} s at dt = {loaded.dt:g} s stores {n_saved:.3g} samples, about "
-            f"{need / 2**30:.3g} GiB while it is measured and written, more than half of this machine's "
-            f"{ram / 2**30:.3g} GiB: give --t-final <= {fits * loaded.dt:.4g} s"
-        )
-
-
 def _run_simulate(args: Any) -> int:
     from .report import closed_loop_bode, plot_trajectory
 
@@ -963,7 +928,7 @@ def _run_simulate(args: Any) -> int:
     elif loaded.sampled and loaded.truth_modes > loaded.model.n_modes:
         on = f"its truth plant of {loaded.truth_modes} modes"
     if args.t_final is not None:
-        longest = _longest_horizon(loaded.dt)
+        longest = memory.longest_horizon(loaded.dt)
         ratio = args.t_final / loaded.dt
         # (inf and nan fail the first test, before round(), which takes neither.)
         if not (0 < args.t_final <= longest and abs(ratio - round(ratio)) <= 1e-9 * ratio):
@@ -987,7 +952,7 @@ def _run_simulate(args: Any) -> int:
         f"jaxflex simulate: {loaded.structure} controller from {args.controller}, {loaded.record['reference']['kind']} "
         f"reference, horizon {loaded.t_final:g} s, dt {loaded.dt:g} s, {loop}, on {on}"
     )
-    _check_memory(loaded, "--t-final" if args.t_final is not None else f"the horizon of {args.controller}")
+    memory.check_simulate(loaded, "--t-final" if args.t_final is not None else f"the horizon of {args.controller}")
     traj = simulate_loaded(loaded, plant=plant)
     spec = jf.Spec().resolved(np.asarray(loaded.u_limit_V), loaded.t_final)
     m = jax.device_get(jf.trajectory_metrics(traj, spec.settle_tol, tip_tol_m=spec.recorder_tip_tol_m))

@@ -17,7 +17,8 @@ Modules, one concept each:
 
 * ``results``: ``MonteCarloResult`` and the per-sample entries;
 * ``batch``: the jitted batch of closed loops, sharded over devices (``shard_map``);
-* ``study``: ``monte_carlo``;
+* ``study``: ``monte_carlo`` and ``SampleStream`` (samples drawn a batch at a time);
+* ``partial``: the batches done, kept on disk so that an interrupted study resumes;
 * ``screen``: ``screen``, one source of uncertainty at a time;
 * ``stats``: metric columns, summaries, Spearman rank sensitivities;
 * ``robust``: ``robust_evaluate``, ``robust_cost`` and ``build_plants`` for robust tuning;
@@ -38,12 +39,14 @@ from .stats import columns as columns
 from .stats import deviation_columns as deviation_columns
 from .stats import spearman as spearman
 from .stats import summarize as summarize
+from .study import SampleStream as SampleStream
 from .study import monte_carlo as monte_carlo
 
 __all__ = [
     "ENGINES",
     "STAT_KEYS",
     "MonteCarloResult",
+    "SampleStream",
     "Spec",
     "build_plants",
     "columns",

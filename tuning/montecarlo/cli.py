@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
 import math
 import pathlib
+import shutil
 import sys
 from typing import Any
 
@@ -86,6 +86,12 @@ def register(subparsers) -> None:
         default=None,
         metavar="M",
         help="also screen one source of uncertainty at a time, M samples each (screen.json, screen.png)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted study (Ctrl-C, SIGTERM) from the batches kept in OUT/partial, with the options "
+        "it ran with: the numbers of an uninterrupted run",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -214,17 +220,67 @@ def _check_dt(problem, option: str) -> None:
         ) from None
 
 
+_NAMES = {"samples": "--samples", "batch": "--batch-size"}
+_SCREEN_NAMES = {"samples": "--screen", "batch": "--batch-size"}
+
+
+def _say_kept(partial: pathlib.Path) -> None:
+    """On Ctrl-C or SIGTERM: how many batches the study kept, and how to go on."""
+    from .partial import MANIFEST
+
+    try:
+        n_batches = json.loads((partial / MANIFEST).read_text())["n_batches"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    kept = len(list(partial.glob("batch_*.npz")))
+    print(
+        f"jaxflex montecarlo: kept {kept} of {n_batches} batches in {partial}: run the same command with --resume "
+        "to continue from them (the numbers of an uninterrupted run)",
+        file=sys.stderr,
+    )
+
+
+def _check_horizon(problem, args: argparse.Namespace) -> None:
+    """``jaxflex simulate``'s checks of the horizon, before the first batch: a Monte Carlo runs the horizons whose
+    response simulate can store and re-run (a file's ``t_final`` and ``dt`` named as the file names them)."""
+    from ..memory import LoopShape, check_stored
+
+    if args.t_final is not None:
+        what = "--t-final"
+    elif args.controller is not None:
+        what = f"t_final of {args.controller}"
+    else:
+        what = "the default horizon"
+    step = "--dt" if args.dt is not None else (f"dt of {args.controller}" if args.controller is not None else "dt")
+    check_stored(
+        LoopShape.of(problem.truth),
+        float(problem.t_final),
+        float(problem.dt),
+        what=what,
+        dt_what=step,
+        step_param=None if problem.sampled else "--dt",  # (a sampled loop's dt divides its period)
+        counts="while jaxflex simulate measures and writes them: a Monte Carlo runs what simulate can re-run",
+    )
+
+
 def run(args: argparse.Namespace) -> int:
+    from .partial import MANIFEST, PartialStore
+
+    partial = pathlib.Path(args.out) / "partial"
+    if args.resume and not (partial / MANIFEST).exists():
+        raise ValueError(f"--resume: no interrupted study in {partial} (a study that finished removes it)")
+    if not args.resume and (partial / MANIFEST).exists():
+        PartialStore(partial, {}, 0, hint="--resume").start(False)  # refuses: the batches of an interrupted study
     _set_host_devices(args.host_devices)
     import jax
 
     import jaxflex as jf
 
+    from ..memory import LoopShape
     from ..problem import default_problem
-    from ..sampling import sample
     from .screen import screen, screen_sources
     from .stats import slew_time_percentiles
-    from .study import monte_carlo
+    from .study import SampleStream, check_montecarlo, monte_carlo, n_deviations
 
     names = ("t_final", "dt", "settle_time", "tip_deflection_mm", "disturbance_nm", "max_modal_tip_mm", "tip_tol_mm")
     for name in names:
@@ -294,6 +350,7 @@ def run(args: argparse.Namespace) -> int:
     problem.validate()
     where = f"the dt of {args.controller}" if args.controller is not None else "the default dt (set --dt)"
     _check_dt(problem, "--dt" if args.dt is not None else where)
+    _check_horizon(problem, args)
     uncertainty = uncertainty_from_args(
         args,
         tip_deflection_m=args.tip_deflection_mm * 1e-3,
@@ -307,29 +364,55 @@ def run(args: argparse.Namespace) -> int:
         screen_sources(uncertainty, what="--screen")  # refuse before the study runs
     tip_tol = None if args.tip_tol_mm == 0 else args.tip_tol_mm * 1e-3
     spec = jf.Spec(settle_time_s=args.settle_time, max_modal_tip_m=args.max_modal_tip_mm * 1e-3, tip_tol_m=tip_tol)
-    samples = sample(jax.random.key(args.seed), args.samples, uncertainty, rig.params)
-    result = monte_carlo(
-        problem.controller,
-        samples,
-        problem,
-        nominal_params=rig.params,
-        pzt_cross_stiffness=rig.pzt_cross_stiffness,
-        uncertainty=uncertainty,
-        spec=spec,
-        batch_size=args.batch_size,
-        engine=args.engine,
-        progress=not args.no_progress,
-    )
+    out = pathlib.Path(args.out)
+    # The samples are drawn a batch at a time (sample i as tuning.sample draws it): a study of any size.
+    samples = SampleStream.create(jax.random.key(args.seed), args.samples, uncertainty, rig.params)
+    # The study's memory (and the screen's rows, studies of --screen samples), before the first batch.
+    for n, names in ((args.samples, _NAMES), (args.screen, _SCREEN_NAMES)):
+        if n is not None:
+            check_montecarlo(
+                LoopShape.of(problem.truth), problem.n_steps, n, min(args.batch_size, n + 1),
+                n_deviations=n_deviations(uncertainty, rig.params), engine=args.engine, names=names,
+            )  # fmt: skip
+    if not args.no_progress:
+        n_steps = problem.n_steps
+        print(
+            f"jaxflex montecarlo: {args.samples} samples and the nominal plant in batches of up to "
+            f"{min(args.batch_size, args.samples + 1)}, {n_steps} steps each ({float(problem.t_final):g} s at dt "
+            f"{float(problem.dt):g} s); Ctrl-C keeps the batches done in {partial} (--resume continues)",
+            file=sys.stderr,
+        )
+    try:
+        result = monte_carlo(
+            problem.controller,
+            samples,
+            problem,
+            nominal_params=rig.params,
+            pzt_cross_stiffness=rig.pzt_cross_stiffness,
+            uncertainty=uncertainty,
+            spec=spec,
+            batch_size=args.batch_size,
+            engine=args.engine,
+            progress=not args.no_progress,
+            partial=partial,
+            resume=args.resume,
+            keep_partial=True,
+            resume_hint="--resume",
+            names=_NAMES,
+        )
+    except KeyboardInterrupt:
+        _say_kept(partial)
+        raise
     summary = dict(result.summary)
     p50, p95 = slew_time_percentiles(result.per_sample)
     summary.update(slew_time_p50_s=p50, slew_time_p95_s=p95)
     summary.update(plant=rig.to_table(), plant_source=str(args.config or args.controller or "default preset"))
     summary.update(seed=args.seed, gains_source=source, devices=[str(d) for d in jax.devices()[: summary["n_devices"]]])
-    out = pathlib.Path(args.out)
     jf.io.atomic_write_json(out / "summary.json", summary)
     write_tables(result, out)
     plot_histograms(result, out / "histograms.png")
     plot_scatter(result, out / "scatter.png")
+    shutil.rmtree(partial, ignore_errors=True)  # the study's files are written: its kept batches are not needed
     _print_report(summary)
     if args.screen is not None:
         table = screen(problem.controller, jax.random.key(args.seed), args.screen, problem, uncertainty, spec=spec,
@@ -400,6 +483,11 @@ def _table(result) -> dict[str, np.ndarray]:
     return cols
 
 
+_CSV_BLOCK = 65536
+_SCATTER_MAX = 20000
+"""Most points a scatter plot draws (every k-th sample of a larger study: the same picture, bounded memory)."""
+
+
 def write_tables(result, out: pathlib.Path) -> None:
     """``samples.npz`` (arrays as computed) and ``samples.csv`` (one row per sample)."""
     import jaxflex as jf
@@ -409,12 +497,14 @@ def write_tables(result, out: pathlib.Path) -> None:
     with jf.io.atomic_open(out / "samples.npz", "wb") as fh:
         np.savez(fh, **arrays)
     cols = _table(result)
-    text = io.StringIO()
-    writer = csv.writer(text)
-    writer.writerow(list(cols))
-    for row in zip(*cols.values()):
-        writer.writerow([f"{v:.10g}" if isinstance(v, (float, np.floating)) else int(v) for v in row])
-    jf.io.atomic_write_text(out / "samples.csv", text.getvalue())
+    # Written a block of rows at a time: the text of a large study is never held whole.
+    with jf.io.atomic_open(out / "samples.csv", "w") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(list(cols))
+        n = len(next(iter(cols.values())))
+        for lo in range(0, n, _CSV_BLOCK):
+            block = [np.asarray(v[lo : lo + _CSV_BLOCK]).tolist() for v in cols.values()]
+            writer.writerows([f"{v:.10g}" if isinstance(v, float) else int(v) for v in row] for row in zip(*block))
 
 
 def plot_histograms(result, path: pathlib.Path) -> None:
@@ -493,15 +583,17 @@ def plot_scatter(result, path: pathlib.Path, top: int = 3) -> None:
         return
     fig, axes = plt.subplots(len(metrics), top + 1, figsize=(3.6 * (top + 1), 2.9 * len(metrics)), squeeze=False)
     ranked_div = sorted(devs, key=lambda d: -abs(_div_corr(devs[d], ps["diverged"])))
+    thin = -(-ps["diverged"].size // _SCATTER_MAX)  # every thin-th sample is drawn (all up to _SCATTER_MAX)
     for row, name in zip(axes, metrics):
         sens = sm["sensitivity"].get(name, {})
         ranked = sorted(sens, key=lambda d: -abs(sens[d]))[:top]
-        y = cols[name]
+        y = cols[name][::thin]
         for ax, dev in zip(row, ranked):
-            x = devs[dev]
-            good = ~ps["diverged"] & np.isfinite(y)
-            ax.scatter(x[good & ps["passed"]], y[good & ps["passed"]], s=3, c="tab:green", label="pass")
-            ax.scatter(x[good & ~ps["passed"]], y[good & ~ps["passed"]], s=3, c="tab:orange", label="fail")
+            x = devs[dev][::thin]
+            good = ~ps["diverged"][::thin] & np.isfinite(y)
+            ok = ps["passed"][::thin]
+            ax.scatter(x[good & ok], y[good & ok], s=3, c="tab:green", label="pass")
+            ax.scatter(x[good & ~ok], y[good & ~ok], s=3, c="tab:orange", label="fail")
             if name.startswith(("peak_voltage", "max_modal")) and np.any(y[good] > 0):
                 ax.set_yscale("log")
             ax.set_xlabel(f"{dev} ({'m' if dev.startswith('patch') else 'relative'})", fontsize=8)

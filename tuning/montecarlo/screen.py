@@ -10,8 +10,8 @@ import jax
 import jaxflex as jf
 
 from ..problem import TuningProblem
-from ..sampling import Uncertainty, sample
-from .study import monte_carlo
+from ..sampling import Uncertainty
+from .study import SampleStream, monte_carlo
 
 
 def screen_sources(uncertainty: Uncertainty, what: str = "screen") -> list[tuple[str, float]]:
@@ -66,7 +66,7 @@ def screen(
         bar = jf.io.Progress(len(sources) + 1, "screen", stream=None if progress is True else progress)
 
     def row(source: str, spread: float | None, unc: Uncertainty) -> dict[str, Any]:
-        samples = sample(key, n, unc, kwargs.get("nominal_params"))
+        samples = SampleStream.create(key, n, unc, kwargs.get("nominal_params"))
         res = monte_carlo(controller, samples, problem, uncertainty=unc, progress=False, **kwargs)
         f = res.summary["failures"]
         gain = res.summary["stats"]["input_gain_error"]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import pathlib
 import time
 from collections.abc import Sequence
 from typing import IO, Any
@@ -13,11 +15,185 @@ import numpy as np
 
 import jaxflex as jf
 
+from .. import memory
 from ..problem import TuningProblem, default_problem
-from ..sampling import Samples, Uncertainty
+from ..sampling import Samples, Uncertainty, sample
 from .batch import ENGINES, BatchConfig, Shared, items_of, resolve_devices, run_batch
-from .results import MonteCarloResult, metrics_dict, nominal_report, passed
+from .partial import PartialStore, digest
+from .results import METRIC_KEYS, MonteCarloResult, metrics_dict, nominal_report, passed
 from .stats import summarize
+
+_SAMPLE = "sample__"  # per-sample keys of a batch's part (index, deviations) beside its metrics
+_DEV = _SAMPLE + "deviation__"
+NAMES = {"samples": "the number of samples", "batch": "batch_size"}
+"""How ``monte_carlo``'s memory refusals name the study's size and its batch (the CLI passes its options)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleStream:
+    """``tuning.sample(key, n, uncertainty, nominal)``, drawn a batch at a time.
+
+    Sample i is the same as in ``sample(key, n, ...)`` (each is drawn from ``fold_in(key, i)`` alone),
+    but a study of any size holds one batch of them at a time: pass a stream instead of ``Samples``
+    to ``monte_carlo`` for a study whose samples would not fit in memory at once. Make one with
+    ``SampleStream.create``.
+    """
+
+    key: Any
+    n: int
+    uncertainty: Uncertainty
+    nominal: jf.LinkParams
+
+    @classmethod
+    def create(
+        cls, key: Any, n: int, uncertainty: Uncertainty | None = None, nominal: jf.LinkParams | None = None
+    ) -> SampleStream:
+        """The stream of ``sample(key, n, uncertainty, nominal)`` (checked as ``sample`` checks them)."""
+        uncertainty = Uncertainty() if uncertainty is None else uncertainty
+        nominal = jf.LinkParams.paper() if nominal is None else nominal
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"the number of samples n must be a positive integer, got {n!r}")
+        sample(key, 1, uncertainty, nominal)  # the key, the distribution and the nominal plant checked
+        return cls(key, int(n), uncertainty, nominal)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def take(self, start: int, stop: int) -> Samples:
+        """Samples ``start`` to ``stop - 1``."""
+        return sample(self.key, int(stop - start), self.uncertainty, self.nominal, start=int(start))
+
+    def validate(self, width: int) -> None:
+        """Draw every sample, ``width`` at a time (one compiled shape), and refuse a non-physical one."""
+        width = min(int(width), self.n)
+        for lo in range(0, self.n, width):
+            self.take(min(lo, self.n - width), min(lo, self.n - width) + width)
+
+
+def _window(samples: Samples | SampleStream, start: int, width: int) -> tuple[Samples, int]:
+    """(``width`` samples that hold sample ``start`` on (those of the batch), the offset of ``start`` in them):
+    every batch draws one shape."""
+    n = len(samples)
+    lo = max(min(start, n - width), 0)
+    if isinstance(samples, SampleStream):
+        return samples.take(lo, lo + width), start - lo
+    return samples.take(slice(lo, lo + width)), start - lo
+
+
+def _wait(tree: Any) -> None:
+    """Block until ``tree``'s arrays are computed, back in Python every few ms: Ctrl-C and SIGTERM then act at
+    once (a blocking read of a batch in flight holds them until the batch ends)."""
+    for leaf in jax.tree_util.tree_leaves(tree):
+        while not leaf.is_ready():
+            time.sleep(0.005)
+
+
+def _run_one(cfg, shared, samples, nominal_params, start, stop, batch, devs) -> dict[str, np.ndarray]:
+    """Items ``start`` to ``stop - 1`` of the study (the nominal plant is item ``len(samples)``), padded to
+    ``batch`` with the last: their metrics, input-gain errors, and the samples' index and deviations."""
+    n = len(samples)
+    width = min(batch, n)
+    drawn, offset = _window(samples, start, width)
+    items = items_of(drawn, nominal_params)  # the nominal plant after the window: item `width`
+    k, m = stop - start, min(stop, n) - min(start, n)
+    idx = offset + np.minimum(np.arange(batch), k - 1)  # pad the last batch with its last item
+    out = run_batch(cfg, shared, items.take(idx), devs)
+    _wait(out)
+    metrics, gain_error = out
+    part = metrics_dict(jax.tree_util.tree_map(lambda a: np.asarray(a)[:k], metrics), np.asarray(gain_error)[:k])
+    part[_SAMPLE + "index"] = np.asarray(drawn.index)[offset : offset + m]
+    for name, v in drawn.deviation.items():
+        part[_DEV + name] = np.asarray(v)[offset : offset + m]
+    return part
+
+
+def _whole(part: dict[str, np.ndarray], k: int, m: int) -> bool:
+    """Whether a kept batch holds ``k`` items' metrics and ``m`` samples' entries."""
+    return (
+        all(key in part and len(part[key]) == k for key in (*METRIC_KEYS, "diverged", "diverged_step"))
+        and len(part.get(_SAMPLE + "index", ())) == m
+    )
+
+
+def _settings(cfg, shared, samples, nominal_params, batch, per_device, devs) -> dict[str, Any]:
+    """What fixes every sample's numbers: the manifest of a study's kept batches."""
+    if isinstance(samples, SampleStream):
+        drawn = {
+            "key": digest(samples.key),
+            "uncertainty": samples.uncertainty.to_dict(),
+            "around": digest(samples.nominal),
+        }
+    else:
+        drawn = {"digest": digest(samples)}
+    return {
+        "n_samples": len(samples),
+        "samples": drawn,
+        "nominal_params": digest(nominal_params),
+        "controller_reference_loop": digest(shared),
+        "batch": {"items": batch, "per_device": per_device, "devices": len(devs)},
+        "config": dataclasses.asdict(cfg),
+        "jax": jax.__version__,
+    }
+
+
+def _check_memory(problem, samples, nominal_params, cfg, batch, n, names) -> None:
+    """Refuse a study whose batch or per-sample results would not fit (``tuning.memory``)."""
+    names = {**NAMES, **(names or {})}
+    shape = memory.LoopShape.of(problem.truth)
+    if isinstance(samples, SampleStream):
+        n_dev = n_deviations(samples.uncertainty, samples.nominal)
+    else:
+        n_dev = sum(int(np.prod(np.shape(v)[1:], dtype=int)) for v in samples.deviation.values())
+    check_montecarlo(
+        shape, problem.n_steps, n, batch, n_deviations=n_dev, engine=cfg.engine, save_every=cfg.save_every,
+        n_elements=max(cfg.n_elements, jf.plant.min_elements(max(cfg.truth_modes, cfg.n_modes))), names=names,
+    )  # fmt: skip
+
+
+def n_deviations(uncertainty: Uncertainty, nominal: jf.LinkParams) -> int:
+    """The numbers a sample of ``uncertainty`` around ``nominal`` records as its deviations."""
+    n = sum(int(np.size(getattr(nominal, k))) for k, v in uncertainty.relative.items() if v > 0)
+    return n + (int(np.size(nominal.r_s)) if uncertainty.patch_shift_m > 0 else 0)
+
+
+def check_montecarlo(
+    shape: memory.LoopShape,
+    n_steps: int,
+    n: int,
+    batch: int,
+    *,
+    n_deviations: int,
+    engine: str = "stream",
+    save_every: int = 1,
+    n_elements: int = 40,
+    names: dict[str, str] | None = None,
+) -> None:
+    """Refuse a study of ``n`` samples in batches of ``batch`` items that would not fit, naming the number of
+    samples (its per-sample results) or the batch size (a batch's plants and loops) and the largest that fits."""
+    names = {**NAMES, **(names or {})}
+    record = memory.record_bytes(shape.n_inputs + 2 * shape.n_outputs + 5 + n_deviations)
+
+    def batch_bytes(b: int) -> float:
+        return memory.montecarlo_batch_bytes(shape, n_steps, b, engine=engine, save_every=save_every,
+                                             n_elements=n_elements)  # fmt: skip
+
+    def study(k: int) -> float:
+        return memory.montecarlo_results_bytes(k, record) + batch_bytes(min(batch, k + 1))
+
+    memory.check(
+        study,
+        n,
+        subject=f"a Monte Carlo study of {names['samples']} = {n}",
+        param=names["samples"],
+        counts=f"{record} bytes of results a sample, kept for the summary, and a batch of {batch}",
+    )
+    memory.check(
+        lambda b: memory.montecarlo_results_bytes(n, record) + batch_bytes(b),
+        batch,
+        subject=f"a Monte Carlo batch of {batch} samples ({names['batch']})",
+        param=names["batch"],
+        counts="each sample's plant built and its closed loop, beside the study's results",
+    )
 
 
 def check_controller(controller: Any, problem: TuningProblem) -> None:
@@ -87,6 +263,11 @@ def monte_carlo(
     progress: bool | IO = True,
     pzt_cross_stiffness: bool = True,
     unroll: int = 1,
+    partial: str | pathlib.Path | None = None,
+    resume: bool = False,
+    keep_partial: bool = False,
+    resume_hint: str = "resume=True",
+    names: dict[str, str] | None = None,
 ) -> MonteCarloResult:
     """Run ``controller`` (designed on the nominal model) on every sampled plant.
 
@@ -94,7 +275,8 @@ def monte_carlo(
         controller: the ``jf.Controller`` under test, built on ``problem.model`` (e.g.
             ``jf.DecoupledSMC.build(problem.model, gains)``, or ``problem.controller``;
             ``None`` means ``problem.controller``).
-        samples: ``tuning.sample(key, n, uncertainty)``.
+        samples: ``tuning.sample(key, n, uncertainty)``, or ``SampleStream.create(key, n, uncertainty)``
+            (the same samples, drawn a batch at a time: a study of any size).
         problem: scenario, reference, horizon, dt and limits (default
             ``tuning.default_problem()``: 45° slew, 40 s, dt = 1 ms, 10 V / 200 V, commanded
             voltages applied unsaturated as in the tuner unless ``problem.saturate``).
@@ -118,6 +300,19 @@ def monte_carlo(
         progress: draw a progress bar on stderr (or on the given stream).
         pzt_cross_stiffness: passed to ``build_model`` for the sampled plants.
         unroll: ``lax.scan`` unroll of the integrator (a performance knob).
+        partial: a folder in which each batch's results are kept as soon as it is done
+            (``tuning.montecarlo.partial``): an interrupted study (Ctrl-C, SIGTERM, a crash) keeps
+            them, and ``resume=True`` runs only the others, for the numbers of an uninterrupted
+            study. The folder is removed at the end unless ``keep_partial``.
+        resume: take the batches kept in ``partial`` (they must be this study's: checked).
+        resume_hint: how a refusal about ``partial`` names ``resume`` (the CLI: ``--resume``).
+        names: how the memory refusals name the size of the study and of a batch
+            (``{"samples": ..., "batch": ...}``; default ``NAMES``).
+
+    Every batch is checked against the memory available first (``tuning.memory``): a study whose
+    per-sample results or batch would not fit is refused, naming the largest that fits. Only one
+    batch's plants and loops exist at a time; the per-sample results (a few hundred bytes each) are
+    kept for the summary.
 
     Returns:
         ``MonteCarloResult``.
@@ -143,8 +338,10 @@ def monte_carlo(
     if not isinstance(spec, jf.Spec):
         raise ValueError(f"spec must be a jf.Spec, got {type(spec).__name__}")
     spec = spec.resolved(problem.limits, problem.t_final)
-    if not isinstance(samples, Samples):
-        raise ValueError(f"samples must be tuning.Samples (from tuning.sample), got {type(samples).__name__}")
+    if not isinstance(samples, (Samples, SampleStream)):
+        raise ValueError(
+            f"samples must be tuning.Samples (from tuning.sample) or a SampleStream, got {type(samples).__name__}"
+        )
     if not isinstance(batch_size, (int, np.integer)) or isinstance(batch_size, bool) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     if engine not in ENGINES:
@@ -188,7 +385,9 @@ def monte_carlo(
         explode_m=float(explode_m),
         save_every=int(save_every) if engine == "simulate" else 1,
         noisy=noise_std is not None,
-        disturbed=bool(np.any(np.asarray(samples.disturbance_torque) != 0)),
+        disturbed=bool(samples.uncertainty.disturbance_torque_Nm > 0)
+        if isinstance(samples, SampleStream)
+        else bool(np.any(np.asarray(samples.disturbance_torque) != 0)),
         saturate=bool(problem.saturate),
         unroll=int(unroll),
         n_elements=n_elements,
@@ -206,7 +405,6 @@ def monte_carlo(
     )
     devs = resolve_devices(devices)
     n = len(samples)
-    items = items_of(samples, nominal_params)
     total = n + 1  # the nominal plant rides along as the last item
     # Every device gets the same per-device shape whatever the device count, so each
     # sample runs through the same compiled kernel and the numbers do not change with it.
@@ -214,17 +412,27 @@ def monte_carlo(
     n_batches = -(-n // (per_device * len(devs)))
     per_device = -(-total // (n_batches * len(devs))) if n_batches > 1 else per_device
     batch = per_device * len(devs)
+    n_batches = -(-total // batch)
+    _check_memory(problem, samples, nominal_params, cfg, batch, n, names)
+    if isinstance(samples, SampleStream):
+        samples.validate(batch)  # every sample physical, before the first batch (one at a time: nothing kept)
+    store = None
+    if partial is not None:
+        store = PartialStore(partial, _settings(cfg, shared, samples, nominal_params, batch, per_device, devs),
+                             n_batches, hint=resume_hint)  # fmt: skip
+    kept = {} if store is None else store.start(bool(resume))
     bar = None
     if progress:
         bar = jf.io.Progress(n, "montecarlo", stream=None if progress is True else progress)
     chunks, n_pass, n_div = [], 0, 0
     t_final = float(problem.t_final)
-    for start in range(0, total, batch):
-        stop = min(start + batch, total)
-        idx = np.minimum(np.arange(start, start + batch), stop - 1)  # pad the last batch with its last item
-        metrics, gain_error = run_batch(cfg, shared, items.take(idx), devs)
-        part = metrics_dict(jax.tree_util.tree_map(lambda a, k=stop - start: np.asarray(a)[:k], metrics),
-                            np.asarray(gain_error)[: stop - start])  # fmt: skip
+    for b in range(n_batches):
+        start, stop = b * batch, min((b + 1) * batch, total)
+        part = kept.get(b)
+        if part is None or not _whole(part, stop - start, min(stop, n) - min(start, n)):
+            part = _run_one(cfg, shared, samples, nominal_params, start, stop, batch, devs)
+            if store is not None:
+                store.write(b, part)
         chunks.append(part)
         m = min(stop, n) - start
         if bar is not None and m > 0:
@@ -233,12 +441,15 @@ def monte_carlo(
             bar.update(m, info=f"pass {n_pass / max(start + m, 1):.1%} diverged {n_div}")
     if bar is not None:
         bar.close()
-    metrics = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    if store is not None and not keep_partial:
+        store.remove()
+    metrics = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0] if not k.startswith(_SAMPLE)}
     metrics["passed"] = passed(metrics, spec, t_final)
     nominal = {k: v[-1] for k, v in metrics.items()}
     per_sample = {k: v[:n] for k, v in metrics.items()}
-    per_sample["index"] = np.asarray(samples.index)
-    deviation = {k: np.asarray(v) for k, v in samples.deviation.items()}
+    per_sample["index"] = np.concatenate([c[_SAMPLE + "index"] for c in chunks])
+    names_dev = [k[len(_DEV) :] for k in chunks[0] if k.startswith(_DEV)]
+    deviation = {k: np.concatenate([c[_DEV + k] for c in chunks]) for k in names_dev}
     summary = summarize(per_sample, deviation, spec, t_final, problem.truth.n_modes)
     summary.update(
         t_final=t_final,
