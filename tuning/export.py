@@ -357,7 +357,7 @@ def implementation_from(record: dict, model: jf.Model) -> tuple[Any, int]:
 
 PLANT_RTOL = 1e-9
 """Relative tolerance within which ``model.arrays`` must be the model of ``plant`` (rebuilt by ``jf.Rig.model()``;
-on the machine that wrote the file the two are the same to the bit). A float32 model: 1000 of its round-offs."""
+on the machine that wrote the file the two are the same to the bit). With float32 (``JAXFLEX_ENABLE_X64=0``): 1e-2."""
 
 _MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(jf.Model))
 
@@ -385,7 +385,9 @@ def _check_model_of_plant(arrays: dict[str, np.ndarray], rig: jf.Rig, source: st
     Carlo samples around and the truth plant is built from) to ``PLANT_RTOL``, naming the first entry that differs."""
     built = rig.model()
     dtype = np.asarray(built.A).dtype
-    rtol = PLANT_RTOL if dtype == np.float64 else 1e3 * float(np.finfo(dtype).eps)
+    # (plus round-off of the array's largest entry: an entry that is 0 may be 1e-15. A float32 build differs from
+    # a float64 file by up to 1.3e-4 in A and B, through M's inverse.)
+    rtol, floor = (PLANT_RTOL, 1e-3 * PLANT_RTOL) if dtype == np.float64 else (1e-2, 1e-4)
     for name in _MODEL_FIELDS:
         given, runs = arrays[name], np.asarray(getattr(built, name), float)
         if given.shape != runs.shape:
@@ -394,7 +396,7 @@ def _check_model_of_plant(arrays: dict[str, np.ndarray], rig: jf.Rig, source: st
                 f"{rig.n_patches} patches, {rig.n_elements} elements): the model arrays must be the model of the plant"
             )
         scale = np.maximum(np.abs(given), np.abs(runs))
-        bad = ~(np.abs(given - runs) <= rtol * scale + 1e-3 * rtol * np.max(np.abs(runs), initial=0.0))
+        bad = ~(np.abs(given - runs) <= rtol * scale + floor * np.max(np.abs(runs), initial=0.0))
         if np.any(bad):
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
             g, r = float(given[idx]), float(runs[idx])
