@@ -373,7 +373,8 @@ def _draw(args: argparse.Namespace, out: pathlib.Path, problem, columns: dict, r
         "response.png": lambda path: plot_response(problem, columns, path),
         "cost_history.png": lambda path: plot_history(result.history, path, problem.limits),
     }
-    for name, draw in plots.items():
+    written = []
+    for name, draw in ({} if args.no_plots else plots).items():
         try:
             draw(out / name)
             written.append(name)
