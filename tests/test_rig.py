@@ -238,7 +238,7 @@ def test_tune_montecarlo_and_simulate_on_a_rig_from_a_file(tmp_path, capsys):
     rig_file = EXAMPLES / "steel_rig.toml"
     cfg = _write(
         tmp_path / "my_rig.toml",
-        rig_file.read_text() + "\n[problem]\nt_final = 0.6\n\n[tuner]\niterations = 2\n",
+        rig_file.read_text() + "\n[problem]\nt_final = 0.6\nduration_s = 0.5\n\n[tuner]\niterations = 2\n",
     )
     out = tmp_path / "tune"
     assert cli.main(["tune", "--config", str(cfg), "--out", str(out), "--quiet"]) == 0
