@@ -53,7 +53,12 @@ class SampleStream:
         nominal = jf.LinkParams.paper() if nominal is None else nominal
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"the number of samples n must be a positive integer, got {n!r}")
-        sample(key, 1, uncertainty, nominal)  # the key, the distribution and the nominal plant checked
+        if isinstance(key, (bool, int, float, np.number)) or not hasattr(key, "dtype"):
+            sample(key, 1, uncertainty, nominal)  # refuses it, naming the fix
+        if not isinstance(uncertainty, Uncertainty):
+            raise ValueError(f"uncertainty must be a tuning.Uncertainty, got {type(uncertainty).__name__}")
+        uncertainty.validate()
+        nominal.validate()
         return cls(key, int(n), uncertainty, nominal)
 
     def __len__(self) -> int:
