@@ -183,14 +183,14 @@ def test_the_estimate_bounds_what_xla_allocates_for_a_tuning_step():
     assert xla <= estimate <= 3 * xla
 
 
-@pytest.mark.parametrize(("n", "batch_size"), [(7, 3), (3, 3)])
-def test_a_streamed_study_equals_the_study_of_its_samples_drawn_at_once(n, batch_size):
-    # 7 in 3 batches of 3 (the last padded), 3 in 2 (the nominal plant alone in the last): one compiled shape.
-    problem = default_problem(t_final=0.05, dt=1e-3)
-    gains = jf.SMCGains.create([10.0] * 3, [10.0, 0.1, 0.01], [0.1, 1e-3, 1e-4])
-    ctrl = jf.DecoupledSMC.build(problem.model, gains)
-    unc = Uncertainty(relative={"E": 0.03, "xi": 0.3}, tip_deflection_m=1e-3)
-    kw = dict(uncertainty=unc, batch_size=batch_size, progress=False)
+@pytest.mark.parametrize("n", [5, 2])
+def test_a_streamed_study_equals_the_study_of_its_samples_drawn_at_once(n):
+    # 5 in 3 batches of 2, 2 in 2 (the nominal plant alone in the last): one compiled shape, that of
+    # tests/test_montecarlo_interrupt.py's studies (jaxflex montecarlo's default job at 2 s in batches of 2).
+    problem = default_problem(t_final=2.0)
+    ctrl = jf.DecoupledSMC.build(problem.model, jf.SMCGains.paper(), problem.switching)
+    unc = Uncertainty()
+    kw = dict(uncertainty=unc, batch_size=2, progress=False)
     at_once = monte_carlo(ctrl, sample(jax.random.key(5), n, unc), problem, **kw)
     streamed = monte_carlo(ctrl, SampleStream.create(jax.random.key(5), n, unc), problem, **kw)
     for got, want in ((streamed.per_sample, at_once.per_sample), (streamed.deviation, at_once.deviation)):

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+import tuning.montecarlo.cli as mc_cli
 from jaxflex.cli import main
 
 # 19 samples and the nominal plant in 10 batches of 2, each a fraction of a second: the signal lands
@@ -22,7 +23,9 @@ def _args(out, seed: int = 3, *extra: str) -> list[str]:
             "--no-progress", "--out", str(out), *extra]  # fmt: skip
 
 
-def test_an_interrupted_monte_carlo_keeps_its_batches_and_resumes_to_the_uninterrupted_numbers(tmp_path, capsys):
+def test_an_interrupted_monte_carlo_keeps_its_batches_and_resumes_to_the_uninterrupted_numbers(
+    tmp_path, capsys, monkeypatch
+):
     broken = tmp_path / "broken"
     proc = subprocess.Popen(
         [sys.executable, "-m", "jaxflex.cli", *_args(broken)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -39,6 +42,10 @@ def test_an_interrupted_monte_carlo_keeps_its_batches_and_resumes_to_the_uninter
     assert 1 <= len(kept) < N_BATCHES
     assert f"kept {len(kept)} of {N_BATCHES} batches" in err
     assert not (broken / "summary.json").exists()
+
+    # (The numbers are what is compared: the in-process runs draw no plots.)
+    for name in ("plot_histograms", "plot_scatter"):
+        monkeypatch.setattr(mc_cli, name, lambda result, path: None)
 
     # A fresh run into that folder does not discard them, and a resume with other settings names what differs.
     assert main(_args(broken)) == 2
