@@ -46,17 +46,29 @@ def _largest(err: str, param: str) -> float:
 def test_available_memory_is_the_least_of_meminfo_the_cgroup_and_the_machine(monkeypatch):
     files = {
         "/proc/meminfo": "MemTotal:  16000000 kB\nMemAvailable:  4096 kB\n",
-        "/proc/self/cgroup": "0::/job\n",
-        "/sys/fs/cgroup/job/memory.max": "3000000\n",
+        "/proc/self/cgroup": "0::/job/step\n",
+        "/sys/fs/cgroup/job/step/memory.max": "max\n",  # the process's cgroup: no limit of its own
+        "/sys/fs/cgroup/job/step/memory.current": "1000000\n",
+        "/sys/fs/cgroup/job/memory.max": "3000000\n",  # its parent's limit holds
         "/sys/fs/cgroup/job/memory.current": "1000000\n",
         "/sys/fs/cgroup/job/memory.stat": "anon 900000\ninactive_file 20000\n",
     }
     monkeypatch.setattr(memory, "_read", files.get)
     assert memory._meminfo_available() == 4096 * 1024
-    assert memory._cgroup_free() == 3000000 - 1000000 + 20000  # its limit less its use, the reclaimable cache free
+    assert memory._cgroup_free() == 3000000 - 1000000 + 20000  # the limit less the use, the reclaimable cache free
     assert memory.available_bytes() == 2020000
     files["/sys/fs/cgroup/job/memory.max"] = "max\n"  # no cgroup limit: MemAvailable
     assert memory._cgroup_free() is None and memory.available_bytes() == 4096 * 1024
+    files.update(
+        {  # cgroup v1
+            "/proc/self/cgroup": "4:memory:/job\n1:cpu:/\n",
+            "/sys/fs/cgroup/memory/job/memory.limit_in_bytes": "2000000\n",
+            "/sys/fs/cgroup/memory/job/memory.usage_in_bytes": "500000\n",
+            "/sys/fs/cgroup/memory/memory.limit_in_bytes": "9223372036854771712\n",  # v1's "no limit"
+            "/sys/fs/cgroup/memory/memory.usage_in_bytes": "5000000\n",
+        }
+    )
+    assert memory._cgroup_free() == 1500000
     monkeypatch.setattr(memory, "_read", lambda path: None)  # nothing readable: the physical memory
     assert memory.available_bytes() == memory._physical()
 

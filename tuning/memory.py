@@ -27,10 +27,11 @@ u_applied of one step), with constants measured from XLA's own buffer assignment
   of the whole study on the host (``RESULT_COPIES`` copies of a sample's record while the summary,
   tables and plots are made).
 
-Available memory (``available_bytes``): the least of ``/proc/meminfo``'s ``MemAvailable``, the cgroup's
-limit less its use (v2 ``memory.max``, v1 ``memory.limit_in_bytes``), the physical memory, and on an
-accelerator the default device's free memory; ``None`` (no check) where none can be read. Tests
-replace ``available_bytes`` to try the refusals without allocating.
+Available memory (``available_bytes``): the least of ``/proc/meminfo``'s ``MemAvailable``, the limit less
+the use of the process's memory cgroup and of each above it (v2 ``memory.max``, v1
+``memory.limit_in_bytes``), the physical memory, and on an accelerator the default device's free memory;
+``None`` (no check) where none can be read. Tests replace ``available_bytes`` to try the refusals
+without allocating.
 
 It lives here, with the commands, not in ``jaxflex.simulate``: the core's ``simulate`` runs inside
 ``jit``, ``vmap`` and ``grad`` of its callers' programs and cannot know what they keep around it (a
@@ -125,32 +126,42 @@ def _meminfo_available() -> int | None:
     return None
 
 
+def _cgroup_one(base: str, limit_name: str, used_name: str, cache_key: str) -> int | None:
+    """One cgroup's limit less its use, its reclaimable page cache counted as free (``None``: no limit)."""
+    limit, used = _read(f"{base}/{limit_name}"), _read(f"{base}/{used_name}")
+    if limit is None or used is None or not limit.strip().isdigit() or not used.strip().isdigit():
+        return None
+    cap = int(limit.strip())
+    if cap >= 2**60:  # cgroup v1's "no limit" (v2 writes "max")
+        return None
+    cache = 0
+    for line in (_read(f"{base}/memory.stat") or "").splitlines():
+        key, _, value = line.partition(" ")
+        if key == cache_key and value.strip().isdigit():
+            cache = int(value)
+    return max(cap - int(used.strip()) + cache, 0)
+
+
 def _cgroup_free() -> int | None:
-    """The cgroup's limit less its use (what the kernel could reclaim from its page cache counted as free)."""
-    rel = "/"
+    """The least free share of this process's memory cgroup and its ancestors (their limits all hold):
+    cgroup v2 (``memory.max``) or v1 (``memory.limit_in_bytes``), as ``/proc/self/cgroup`` places it."""
+    places = []
     for line in (_read("/proc/self/cgroup") or "").splitlines():
-        if line.startswith("0::"):
-            rel = line[3:].strip() or "/"
+        hierarchy, _, rest = line.partition(":")
+        controllers, _, path = rest.partition(":")
+        if hierarchy == "0" and not controllers:
+            places.append(("/sys/fs/cgroup", path, "memory.max", "memory.current", "inactive_file"))
+        elif "memory" in controllers.split(","):
+            places.append(
+                ("/sys/fs/cgroup/memory", path, "memory.limit_in_bytes", "memory.usage_in_bytes", "total_inactive_file")
+            )
     best = None
-    for base in {f"/sys/fs/cgroup{rel}".rstrip("/"), "/sys/fs/cgroup"}:
-        for limit_name, used_name, stat_key in (
-            ("memory.max", "memory.current", "inactive_file"),
-            ("memory/memory.limit_in_bytes", "memory/memory.usage_in_bytes", "total_inactive_file"),
-        ):
-            limit, used = _read(f"{base}/{limit_name}"), _read(f"{base}/{used_name}")
-            if limit is None or used is None or not limit.strip().isdigit() or not used.strip().isdigit():
-                continue
-            cap = int(limit.strip())
-            if cap >= 2**60:  # cgroup v1's "no limit"
-                continue
-            cache = 0
-            stat = _read(f"{base}/{limit_name.rpartition('/')[0] + '/' if '/' in limit_name else ''}memory.stat")
-            for line in (stat or "").splitlines():
-                key, _, value = line.partition(" ")
-                if key == stat_key and value.strip().isdigit():
-                    cache = int(value)
-            free = max(cap - int(used.strip()) + cache, 0)
-            best = free if best is None else min(best, free)
+    for root, path, *names in places:
+        parts = [p for p in path.strip().split("/") if p]
+        for depth in range(len(parts), -1, -1):  # the cgroup, then each parent up to the mount's root
+            free = _cgroup_one("/".join([root, *parts[:depth]]), *names)
+            if free is not None:
+                best = free if best is None else min(best, free)
     return best
 
 
