@@ -51,7 +51,7 @@ def test_an_interrupted_monte_carlo_keeps_its_batches_and_resumes_to_the_uninter
     assert main(_args(broken)) == 2
     assert "give --resume to continue it" in capsys.readouterr().err
     assert main(_args(broken, 4, "--resume")) == 2
-    assert "samples.key" in capsys.readouterr().err
+    assert "samples.key (--seed)" in capsys.readouterr().err
     assert len(list((broken / "partial").glob("batch_*.npz"))) == len(kept)
 
     assert main(_args(broken, 3, "--resume")) == 0

@@ -269,8 +269,8 @@ def run(args: argparse.Namespace) -> int:
     partial = pathlib.Path(args.out) / "partial"
     if args.resume and not (partial / MANIFEST).exists():
         raise ValueError(f"--resume: no interrupted study in {partial} (a study that finished removes it)")
-    if not args.resume and (partial / MANIFEST).exists():
-        PartialStore(partial, {}, 0, hint="--resume").start(False)  # refuses: the batches of an interrupted study
+    if not args.resume and (partial / MANIFEST).exists():  # the batches of an interrupted study are not discarded
+        PartialStore(partial, {}, 0, hint="--resume").check_fresh()
     _set_host_devices(args.host_devices)
     import jax
 

@@ -47,6 +47,27 @@ def _normal(doc: Any) -> Any:
     return json.loads(json.dumps(doc, default=str))
 
 
+#: The options of ``jaxflex montecarlo`` that set a manifest's entries (named beside an entry that differs).
+OPTIONS = {
+    "n_samples": "--samples",
+    "samples.key": "--seed",
+    "samples.uncertainty": "the uncertainty options",
+    "samples.around": "the rig",
+    "nominal_params": "the rig",
+    "controller_reference_loop": "--controller or --gains",
+    "batch.items": "--batch-size",
+    "batch.per_device": "--batch-size",
+    "batch.devices": "--host-devices",
+    "config.t_final": "--t-final",
+    "config.dt": "--dt",
+    "config.engine": "--engine",
+    "config.saturate": "--saturate",
+    "config.tip_tol_m": "--tip-tol-mm",
+    "config.disturbed": "--disturbance-nm",
+    "config.noisy": "--noise-std",
+}
+
+
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
     if isinstance(old, dict) and isinstance(new, dict):
         out = []
@@ -55,7 +76,9 @@ def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
         return out
     if old != new:
         show = lambda v: json.dumps(v) if len(json.dumps(v)) <= 40 else json.dumps(v)[:37] + "..."  # noqa: E731
-        return [f"{prefix[:-1]} ({show(old)} there, {show(new)} here)"]
+        key = prefix[:-1]
+        option = next((v for k, v in OPTIONS.items() if key == k or key.startswith(k + ".")), None)
+        return [f"{key}{'' if option is None else f' ({option})'}: {show(old)} there, {show(new)} here"]
     return []
 
 
@@ -75,16 +98,24 @@ class PartialStore:
         """The batches kept so far."""
         return [b for b in range(self.n_batches) if self.path(b).is_file()]
 
+    def check_fresh(self) -> None:
+        """Refuse to start a study afresh over the kept batches of an interrupted one (a study stopped before
+        its first batch kept nothing, and is simply started again)."""
+        kept = list(self.folder.glob("batch_*.npz"))
+        if (self.folder / MANIFEST).exists() and kept:
+            raise ValueError(
+                f"{self.folder} holds the batches of an interrupted Monte Carlo study ({len(kept)} kept): "
+                f"give {self.hint} to continue it, or remove {self.folder} to start afresh"
+            )
+
     def start(self, resume: bool) -> dict[int, dict[str, np.ndarray]]:
         """The batches to take over (resume), after checking that they are this study's; a fresh study
         refuses a folder that holds another's batches."""
         manifest = self.folder / MANIFEST
         if not resume:
-            if manifest.exists():
-                raise ValueError(
-                    f"{self.folder} holds the batches of an interrupted Monte Carlo study ({len(self.done())} kept): "
-                    f"give {self.hint} to continue it, or remove {self.folder} to start afresh"
-                )
+            self.check_fresh()
+            for stale in self.folder.glob("batch_*.npz"):  # (files without a manifest: of no study)
+                stale.unlink()
             jf.io.atomic_write_json(manifest, {"format": FORMAT, "settings": self.settings,
                                                "n_batches": self.n_batches})  # fmt: skip
             return {}
@@ -100,7 +131,7 @@ class PartialStore:
             raise ValueError(f"{self.hint}: {manifest} is not a Monte Carlo manifest ({FORMAT}): remove {self.folder}")
         diff = _differences(doc.get("settings"), self.settings)
         if doc.get("n_batches") != self.n_batches:
-            diff.append(f"n_batches ({doc.get('n_batches')} there, {self.n_batches} here)")
+            diff.append(f"n_batches (--samples, --batch-size): {doc.get('n_batches')} there, {self.n_batches} here")
         if diff:
             raise ValueError(
                 f"{self.hint}: {self.folder} holds batches of another study; these settings differ: "
