@@ -933,6 +933,14 @@ def _gradient_job(
     return out
 
 
+def _slew_fitting(t_final: float) -> dict[str, float]:
+    """The default job's horizon ``t_final`` [s] with a slew that ends within it: the job's duration, or
+    0.8 of a shorter horizon (at least the tuner's lower bound on the duration)."""
+    from tuning.structures import DURATION_BOUNDS, SLEW_DURATION
+
+    return {"t_final": t_final, "duration_s": max(DURATION_BOUNDS[0], min(SLEW_DURATION, 0.8 * t_final))}
+
+
 def row_gradient(sizes: Sizes, like_for_like: Loop | None = None, baselines: bool = False) -> dict[str, Any]:
     """Row 3: value_and_grad of the tuning cost against a forward simulation and FD, for the
     default tuning job (``jaxflex tune``'s: ``tuning.slew_problem()``, its 4 parameters of
@@ -947,7 +955,7 @@ def row_gradient(sizes: Sizes, like_for_like: Loop | None = None, baselines: boo
     import tuning
     from tuning.structures import slew_problem, structure_space
 
-    slew = slew_problem() if sizes.grad_slew_t_final is None else slew_problem(t_final=sizes.grad_slew_t_final)
+    slew = slew_problem() if sizes.grad_slew_t_final is None else slew_problem(**_slew_fitting(sizes.grad_slew_t_final))
     out = _gradient_job(slew, structure_space(slew, tune_eps=True), sizes, SLEW_FD_STEP, {"log_T": SLEW_LOG_T_SHIFT})
     out["job"] = "default tuning job (collocated SMC on a quintic slew, jaxflex tune)"
     paper = _problem(sizes.grad_t_final)
@@ -1118,10 +1126,11 @@ def row_tune(sizes: Sizes, work_dir: str | os.PathLike) -> dict[str, Any]:
     work = pathlib.Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=work, prefix="tune-") as tmp:
-        cmd = [sys.executable, "-m", "jaxflex.cli", "tune", "--out", tmp, "--quiet"]
+        cmd = [sys.executable, "-m", "jaxflex.cli", "tune", "--out", tmp, "--quiet", "--overwrite"]  # run twice
         if sizes.tune_t_final is not None:
             config = pathlib.Path(tmp) / "bench.toml"
-            config.write_text(f"[problem]\nt_final = {sizes.tune_t_final!r}\n")
+            fit = _slew_fitting(sizes.tune_t_final)
+            config.write_text(f"[problem]\nt_final = {fit['t_final']!r}\nduration_s = {fit['duration_s']!r}\n")
             cmd += ["--config", str(config)]
         if sizes.tune_iterations is not None:
             cmd += ["--iterations", str(sizes.tune_iterations)]

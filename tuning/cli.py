@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import csv
 import io as _io
-import json
 import pathlib
 import sys
 import time
@@ -556,9 +555,9 @@ def _run_sweep(args: argparse.Namespace) -> int:
     tuned_summary = history = None
     if tuned_dir is not None:
         try:
-            tuned_summary = json.loads((tuned_dir / "summary.json").read_text())
-            history = json.loads((tuned_dir / "history.json").read_text())["history"]
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as exc:
+            tuned_summary = jf.io.read_json(tuned_dir / "summary.json", f"--tuned {tuned_dir}: summary.json")
+            history = jf.io.read_json(tuned_dir / "history.json", f"--tuned {tuned_dir}: history.json")["history"]
+        except (KeyError, TypeError) as exc:
             raise ValueError(f"--tuned {tuned_dir}: cannot read summary.json and history.json ({exc})") from None
         # The tune's costs and settle times are of its own horizon and step: compared with a grid
         # of another, they would mislead (a 10 s tune against a 2 s grid).

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import json
 import math
 import pathlib
 import time
@@ -253,9 +252,9 @@ def run(args: argparse.Namespace) -> int:
     done: dict[str, dict] = {}
     if args.resume:
         try:
-            previous = json.loads((out / "comparison.json").read_text())
+            previous = jf.io.read_json(out / "comparison.json", f"--resume: {out / 'comparison.json'}")
             done = {r["name"]: r for r in previous["rows"]}
-        except (OSError, json.JSONDecodeError, KeyError) as exc:
+        except (KeyError, TypeError) as exc:
             raise ValueError(f"--resume: cannot read {out / 'comparison.json'} ({exc})") from None
     rig = jf.Rig.paper()
     if args.config is not None:

@@ -431,7 +431,7 @@ def _slew_problem_from_config(cfg: dict, structure: str, reference: str) -> Tuni
         duration_s=p["duration_s"],
         switching=p["switching"],
         model=config_model(cfg),
-        params=cfg["rig"].params,
+        params=cfg["rig"].params if sampled else None,  # the truth plant's (the model is built already)
         u_limit=tuple([lim["motor_V"], *lim["pzt_V"]]),
         weights=weights,
         spec=jf.Spec(settle_tol=c["settle_tol"]),

@@ -246,8 +246,6 @@ def slew_problem(
             params=params if model is None else None, n_elements=n_elements, model=model, **overrides,
         )  # fmt: skip
         return realtime_problem(problem, structure, impl, params=params, truth_modes=truth_modes, motor=motor)
-    if model is not None:  # a ready model: params (for the truth plant of a real-time job) build nothing here
-        params = None
     if reference == "step":
         controller = structure if structure in ("decoupled", "joint") else None
         problem = default_problem(

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..argtypes import positive_int, seed
+from ..argtypes import path, positive_int, seed
 
 
 def register(subparsers) -> None:
@@ -34,25 +34,25 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=seed, default=0, help="PRNG seed: same seed, same numbers (default 0)")
     p.add_argument(
         "--gains",
-        type=pathlib.Path,
+        type=path,
         default=None,
         help="JSON with the gains: a `jaxflex tune` summary.json (its tuned gains), a montecarlo summary.json, "
         "or {lam, k, eps}; default: the paper's gains",
     )
     p.add_argument(
         "--controller",
-        type=pathlib.Path,
+        type=path,
         default=None,
         help="controller.json of `jaxflex tune`: its controller, reference, dt, horizon and limits (not with --gains)",
     )
     p.add_argument(
         "--config",
-        type=pathlib.Path,
+        type=path,
         default=None,
         help="TOML file whose [plant] is the nominal rig the plants spread around (not with --controller, "
         "whose file carries its rig); default: the paper's rig",
     )
-    p.add_argument("--out", type=pathlib.Path, required=True, help="output folder")
+    p.add_argument("--out", type=path, required=True, help="output folder")
     p.add_argument(
         "--t-final", type=float, default=None, help="horizon [s] (default: the controller file's, else 40 s)"
     )
@@ -160,13 +160,10 @@ def load_gains(path: pathlib.Path | None, n_channels: int):
 
     if path is None:
         return jf.SMCGains.paper(n_channels - 1), "paper"
+    jf.io.check_path(path, "--gains")
     if not pathlib.Path(path).exists():
         raise ValueError(f"--gains: file {str(path)!r} not found")
-    text = jf.io.read_text(path, f"--gains: {str(path)!r}", ": give a JSON file")
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--gains: {str(path)!r} is not JSON ({exc})") from None
+    data = jf.io.read_json(path, f"--gains: {str(path)!r}", ": give a JSON file")
     for where in (("tuned", "gains"), ("gains",), ()):
         node: Any = data
         for key in where:
