@@ -1785,13 +1785,13 @@ def comparison_markdown(comparison: dict[str, Any]) -> str:
 
 
 def _load_results(path: str | os.PathLike) -> dict[str, Any]:
-    import json
+    import jaxflex as jf
 
     path = pathlib.Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"bench: cannot read --compare {path}: {exc}") from exc
+    try:  # a regular file, bounded, no duplicate key
+        data = jf.io.read_json(path, f"--compare {path}")
+    except ValueError as exc:
+        raise ValueError(f"bench: {exc}") from None
     if not isinstance(data, dict) or not isinstance(data.get("rows"), dict):
         raise ValueError(f"bench: --compare {path} is not a bench.json (no 'rows')")
     return data
