@@ -19,6 +19,7 @@ import threading
 import time
 
 import pytest
+from _cli import run_cli
 
 import jaxflex as jf
 from jaxflex.cli import main
@@ -26,15 +27,6 @@ from tuning.export import read_controller, write_controller
 from tuning.structures import slew_problem
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _run(capsys, argv) -> tuple[int, str, str]:
-    try:
-        rc = main([str(a) for a in argv])
-    except SystemExit as exc:
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, err
 
 
 def _one_line_error(err: str, command: str) -> str:
@@ -146,7 +138,7 @@ def test_simulate_and_montecarlo_both_refuse_a_doubled_entry_of_b(files, tmp_pat
     path = _edited(files, tmp_path, "plant", _scale("model", "arrays", "B", 3, 1, 2.0))
     for command, extra in (("simulate", []), ("montecarlo", ["--samples", "2", "--no-progress"])):
         out = tmp_path / command
-        rc, _, err = _run(capsys, [command, "--controller", path, "--out", out, *extra])
+        rc, _, err = run_cli(capsys, [command, "--controller", path, "--out", out, *extra])
         assert rc == 2 and "model.arrays.B[3][1] is" in _one_line_error(err, command)
         assert not out.exists()
 
@@ -182,7 +174,7 @@ def test_simulate_refuses_a_slew_that_ends_after_the_horizon_as_montecarlo_does(
     # Before: simulate ran it (and said "passes the spec" with the joint barely moved); montecarlo refused it.
     path = _edited(files, tmp_path, "plant", _set("reference", "duration_s", 50.0))
     for command, extra in (("simulate", []), ("simulate", ["--t-final", "1.0"]), ("montecarlo", ["--samples", "2"])):
-        rc, _, err = _run(capsys, [command, "--controller", path, "--out", tmp_path / "out", *extra])
+        rc, _, err = run_cli(capsys, [command, "--controller", path, "--out", tmp_path / "out", *extra])
         line = _one_line_error(err, command)
         assert rc == 2 and "the reference ends at t = 50 s" in line and "after the horizon t_final = 1" in line, line
         assert ("--t-final = 1 s" in line) == bool(extra) or command == "montecarlo"
@@ -209,7 +201,7 @@ def test_a_key_named_twice_is_refused_naming_it_and_where(files, tmp_path, capsy
     path.write_text(compact.replace(old, new))
     with pytest.raises(ValueError, match=needle):
         read_controller(path)
-    rc, _, err = _run(capsys, ["simulate", "--controller", path, "--out", tmp_path / "out"])
+    rc, _, err = run_cli(capsys, ["simulate", "--controller", path, "--out", tmp_path / "out"])
     assert rc == 2 and needle in _one_line_error(err, "simulate")
 
 
@@ -272,7 +264,7 @@ def test_a_deeply_nested_json_file_is_refused_not_a_recursion_error(tmp_path, ca
     path.write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(ValueError, match=r"is nested deeper than the 64 levels"):
         jf.io.read_json(path, f"file {path}")
-    rc, _, err = _run(capsys, ["simulate", "--controller", path, "--out", tmp_path / "out"])
+    rc, _, err = run_cli(capsys, ["simulate", "--controller", path, "--out", tmp_path / "out"])
     assert rc == 2 and f"--controller {path} is nested deeper" in _one_line_error(err, "simulate")
     path.write_text('{"a": ' * 65 + "1" + "}" * 65)  # within Python's recursion limit, beyond the bound
     with pytest.raises(ValueError, match=r"is nested deeper than the 64 levels"):
@@ -298,7 +290,7 @@ def test_a_file_larger_than_the_bound_is_refused_before_it_is_read(tmp_path, cap
     big = tmp_path / "big.toml"
     with open(big, "wb") as fh:  # sparse: no disk used
         fh.truncate(jf.io.MAX_INPUT_BYTES + 1)
-    rc, _, err = _run(capsys, ["tune", "--config", big, "--out", tmp_path / "out"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", big, "--out", tmp_path / "out"])
     assert rc == 2 and f"config {big} is larger than {jf.io.MAX_INPUT_BYTES} bytes" in _one_line_error(err, "tune")
     with pytest.raises(ValueError, match="is larger than 10 bytes"):
         jf.io.read_bytes(big, "x", max_bytes=10)
@@ -340,7 +332,7 @@ def fifo(tmp_path):
 def test_a_fifo_as_an_input_file_is_refused_at_once(tmp_path, capsys, fifo, argv, label):
     # Before: the open() waited for a writer for ever.
     argv = [str(fifo) if a == "FIFO" else str(tmp_path / "out") if a == "OUT" else a for a in argv]
-    rc, _, err = _run(capsys, argv)
+    rc, _, err = run_cli(capsys, argv)
     line = _one_line_error(err, argv[0])
     assert rc == 2 and f"{label.replace('FIFO', str(fifo))} is a FIFO (named pipe), not a regular file" in line
     assert not (tmp_path / "out").exists()
@@ -354,7 +346,7 @@ def test_a_device_or_a_folder_as_an_input_file_is_refused(tmp_path, capsys):
         (["simulate", "--controller", "/dev/null", "--out", out], "--controller /dev/null is a character device"),
         (["tune", "--config", tmp_path, "--out", out], f"config {tmp_path} is a folder, not a regular file"),
     ):
-        rc, _, err = _run(capsys, argv)
+        rc, _, err = run_cli(capsys, argv)
         assert rc == 2 and needle in _one_line_error(err, argv[0])
     assert not out.exists()
     # (only once the above holds: before the fix this read never ended)
@@ -368,20 +360,20 @@ def test_a_device_or_a_folder_as_an_input_file_is_refused(tmp_path, capsys):
 def test_an_output_name_too_long_is_refused_before_the_run_leaving_nothing(tmp_path, capsys):
     # Before: an OSError traceback; under a missing parent only after the whole run, leaving the parent behind.
     for out in (tmp_path / ("x" * 300), tmp_path / "missing" / ("x" * 300)):
-        rc, _, err = _run(capsys, ["montecarlo", "--samples", "2", "--no-progress", "--out", out])
+        rc, _, err = run_cli(capsys, ["montecarlo", "--samples", "2", "--no-progress", "--out", out])
         line = _one_line_error(err, "montecarlo")
         assert rc == 2 and "--out " in line and "is 300 bytes long, more than the 255" in line
     deep = tmp_path.joinpath(*["d" * 200] * 25)  # each name fits, the whole does not
-    rc, _, err = _run(capsys, ["montecarlo", "--samples", "2", "--out", deep])
+    rc, _, err = run_cli(capsys, ["montecarlo", "--samples", "2", "--out", deep])
     assert rc == 2 and "(PATH_MAX, less 256 for the files written in it)" in _one_line_error(err, "montecarlo")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_an_input_name_too_long_is_one_line(tmp_path, capsys):
     for argv in (["tune", "--config", tmp_path / ("c" * 300)], ["simulate", "--controller", tmp_path / ("c" * 300)]):
-        rc, _, err = _run(capsys, [*argv, "--out", tmp_path / "out"])
+        rc, _, err = run_cli(capsys, [*argv, "--out", tmp_path / "out"])
         assert rc == 2 and "is 300 bytes long, more than the 255" in _one_line_error(err, argv[0])
-    rc, _, err = _run(capsys, ["model", "--config", tmp_path / ("c" * 300)])
+    rc, _, err = run_cli(capsys, ["model", "--config", tmp_path / ("c" * 300)])
     assert rc == 2 and "rig file" in _one_line_error(err, "model")
 
 
@@ -400,7 +392,7 @@ def test_an_empty_path_is_refused_naming_the_option(tmp_path, capsys, monkeypatc
     # Before: `--out ""` wrote into the current folder.
     monkeypatch.chdir(tmp_path)
     argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv]
-    rc, _, err = _run(capsys, argv)
+    rc, _, err = run_cli(capsys, argv)
     assert rc == 2 and f"{option} is empty" in _one_line_error(err, argv[0])
     assert list(tmp_path.iterdir()) == []
 

@@ -9,26 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _cli import last_line, run_cli
 
 import jaxflex as jf
-from jaxflex.cli import main
 from tuning.compare import ROWS
 from tuning.export import write_controller
 from tuning.structures import slew_problem
-
-
-def _run(capsys, argv) -> tuple[int, str, str]:
-    try:
-        rc = main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def _last_line(err: str) -> str:
-    return [ln for ln in err.strip().splitlines() if ln.strip()][-1]
-
 
 # --- 1. a slew cut short by the horizon is never a pass -----------------------------------------
 
@@ -87,9 +73,9 @@ def test_a_controller_file_whose_slew_ends_after_its_horizon_is_refused_by_simul
     record["reference"]["duration_s"] = 50.0
     path.write_text(json.dumps(record))
     for argv in (["simulate"], ["montecarlo", "--samples", "2", "--no-progress"]):
-        rc, out, err = _run(capsys, [*argv, "--controller", path, "--out", tmp_path / argv[0]])
+        rc, out, err = run_cli(capsys, [*argv, "--controller", path, "--out", tmp_path / argv[0]])
         assert rc == 2 and "Traceback" not in err, (argv, err[-2000:])
-        line = _last_line(err)
+        line = last_line(err)
         assert "duration" in line and "t_final" in line and "50" in line, line
         assert "passes the spec" not in out
 
@@ -121,7 +107,7 @@ def test_every_structure_and_reference_tunes_from_the_cli(capsys, tmp_path, stru
     paper = reference == "step" and structure in ("decoupled", "joint")
     if not paper:  # the paper's job runs in its continuous loop; the others in the idealised one here
         argv += ["--implementation", "continuous"]
-    rc, _, err = _run(capsys, argv)
+    rc, _, err = run_cli(capsys, argv)
     assert rc == 0, err[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["iterations"] == 2
@@ -140,31 +126,31 @@ BIMORPH = "[plant]\nr_s = [0.1, 0.1]\nr_e = [0.125, 0.125]\nsgn_zc = [1, -1]\n"
 def test_a_bimorph_is_modelled_and_tuned_by_the_jobs_that_never_decouple(capsys, tmp_path):
     rig = tmp_path / "bimorph.toml"
     rig.write_text(BIMORPH)
-    rc, out, err = _run(capsys, ["model", "--config", rig])
+    rc, out, err = run_cli(capsys, ["model", "--config", rig])
     assert rc == 0, err
     assert "no full decoupling" in out and "r_s, r_e" in out and "sgn_zc" in out
-    rc, out, err = _run(capsys, ["model", "--config", rig, "--json"])
+    rc, out, err = run_cli(capsys, ["model", "--config", rig, "--json"])
     report = json.loads(out)
     assert "F" not in report and "sgn_zc" in report["decoupling_error"] and len(report["omega_rad_s"]) == 2
     job = tmp_path / "job.toml"
     job.write_text(BIMORPH + "[problem]\nreference = 'step'\nt_final = 0.05\ndt = 5e-4\n[tuner]\niterations = 1\n")
-    rc, _, err = _run(capsys, ["tune", "--config", job, "--out", tmp_path / "collocated", "--quiet"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", job, "--out", tmp_path / "collocated", "--quiet"])
     assert rc == 0, err[-3000:]
     # The decoupled SMC needs the decoupling: refused, naming the patches' parameters.
-    rc, _, err = _run(capsys, ["tune", "--config", job, "--controller", "decoupled", "--out", tmp_path / "dec"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", job, "--controller", "decoupled", "--out", tmp_path / "dec"])
     assert rc == 2 and "Traceback" not in err
-    line = _last_line(err)
+    line = last_line(err)
     assert "cannot be decoupled" in line and "r_s, r_e" in line and "sgn_zc" in line, line
 
 
 def test_a_rig_beyond_the_sampled_loop_is_refused_naming_its_length(capsys, tmp_path):
     rig = tmp_path / "long.toml"
     rig.write_text("[plant]\nL = 1e6\n")
-    rc, out, err = _run(capsys, ["model", "--config", rig])
+    rc, out, err = run_cli(capsys, ["model", "--config", rig])
     assert rc == 0 and "L = 1e+06 m" in out, err
-    rc, _, err = _run(capsys, ["tune", "--config", rig, "--out", tmp_path / "out", "--quiet"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", rig, "--out", tmp_path / "out", "--quiet"])
     assert rc == 2 and "Traceback" not in err
-    line = _last_line(err)
+    line = last_line(err)
     assert "L = 1e+06 m" in line and "[plant]" in line and "cannot be decoupled" not in line, line
 
 

@@ -4,7 +4,6 @@ message names the option, the file or the key and what to do."""
 
 import json
 import math
-import os
 import pathlib
 import signal
 import subprocess
@@ -13,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from _cli import run_cli, subprocess_env
 
 import jaxflex as jf
 from jaxflex.cli import main
@@ -20,22 +20,6 @@ from jaxflex.cli import main
 REPO = pathlib.Path(__file__).resolve().parents[1]
 # A step: a slew must end within its horizon, and a 50 ms horizon keeps these runs tiny.
 TINY = "[problem]\nreference = 'step'\nt_final = 0.05\ndt = 5e-4\n[tuner]\niterations = 1\n"
-
-
-def _env(**extra) -> dict:
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "MPLBACKEND": "Agg", **extra}
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
-    return env
-
-
-def _run(capsys, argv) -> tuple[int, str, str]:
-    """``main(argv)``: its exit code (argparse's SystemExit included), stdout and stderr."""
-    try:
-        rc = main([str(a) for a in argv])
-    except SystemExit as exc:
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, err
 
 
 @pytest.fixture()
@@ -53,7 +37,7 @@ def test_the_model_is_right_with_x64_off():
     # drowned in the round-off of a Cholesky factor of K (spanning ~10 orders of magnitude).
     out = subprocess.run(
         [sys.executable, "-m", "jaxflex.cli", "model", "--json"],
-        env=_env(JAXFLEX_ENABLE_X64="0"), capture_output=True, text=True, timeout=240, check=True,
+        env=subprocess_env(JAXFLEX_ENABLE_X64="0"), capture_output=True, text=True, timeout=240, check=True,
     ).stdout  # fmt: skip
     report = json.loads(out)
     reference = jf.build_model(jf.LinkParams.paper())
@@ -88,7 +72,9 @@ def test_ctrl_c_while_the_first_step_compiles_exits_130_and_keeps_the_checkpoint
     for i, _ in enumerate(delays):
         out = tmp_path / f"run{i}"
         argv = [sys.executable, "-c", CLI_WITH_SIGINT, "tune", "--config", cfg, "--out", out, "--quiet"]
-        procs.append(subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()))
+        procs.append(
+            subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=subprocess_env())
+        )
     started = []
     for p in procs:
         assert p.stdout.readline().startswith("jaxflex tune:")  # printed just before tuning starts
@@ -113,7 +99,7 @@ def test_sweep_refuses_a_tune_of_another_horizon(capsys, tmp_path, tiny):
     gains = {"lam": [1.0, 10.0, 10.0], "k": [0.01, 0.1, 0.01], "eps": [1e-5, 1e-4, 1e-5]}
     (tuned / "summary.json").write_text(json.dumps({"t_final": 10.0, "dt": 1e-3, "tuned": {"gains": gains}}))
     (tuned / "history.json").write_text(json.dumps({"history": []}))
-    rc, _, err = _run(capsys, ["sweep", "--config", tiny, "--out", tmp_path / "out", "--tuned", tuned,
+    rc, _, err = run_cli(capsys, ["sweep", "--config", tiny, "--out", tmp_path / "out", "--tuned", tuned,
                                "--x", "lam_theta:0.05:3:2", "--y", "k_theta:0.002:0.05:2", "--quiet"])  # fmt: skip
     assert rc == 2
     assert "was tuned with a horizon of 10 s and the sweep's is 0.05 s" in err
@@ -127,19 +113,19 @@ def test_sweep_refuses_a_tune_of_another_horizon(capsys, tmp_path, tiny):
         job = {"t_final": 0.05, "dt": 5e-4, "structure": "decoupled", "reference": "step", "tuned": {"gains": gains}}
         (tuned / "summary.json").write_text(json.dumps({**job, **summary}))
         argv = ["sweep", "--config", tiny, "--out", tmp_path / "out", "--tuned", tuned, *SWEEP_GRID]
-        rc, out, err = _run(capsys, argv)
+        rc, out, err = run_cli(capsys, argv)
         assert rc == 2 and message in err, err
         assert "closed-loop simulations" not in out and not (tmp_path / "out" / "comparison.json").exists()
 
 
 def test_sweep_with_a_baseline_needs_a_seed(capsys, tmp_path, tiny):
-    rc, _, err = _run(capsys, ["sweep", "--config", tiny, "--out", tmp_path / "out", "--baseline", "cmaes",
+    rc, _, err = run_cli(capsys, ["sweep", "--config", tiny, "--out", tmp_path / "out", "--baseline", "cmaes",
                                "--seeds", "0", "--x", "lam_theta:0.05:3:2", "--y", "k_theta:0.002:0.05:2"])  # fmt: skip
     assert rc == 2 and "jaxflex sweep: error: --seeds must be >= 1 with --baseline cmaes" in err
 
 
 def test_bench_refuses_zero_cpu_devices(capsys, tmp_path):
-    rc, _, err = _run(capsys, ["bench", "--cpu-devices", "0", "--out", tmp_path / "b"])
+    rc, _, err = run_cli(capsys, ["bench", "--cpu-devices", "0", "--out", tmp_path / "b"])
     assert rc == 2 and "argument --cpu-devices: must be >= 1, got 0" in err
 
 
@@ -149,12 +135,12 @@ def test_bench_refuses_zero_cpu_devices(capsys, tmp_path):
 def test_montecarlo_dt_is_judged_by_rk4_and_named(capsys, tmp_path):
     # Before: "problem.eps_rate must lie in (0, 695]" for --dt 0.002 (no such option; the paper's
     # gains are stable at 2 ms). Now 2 ms runs, and a step RK4 cannot take names --dt and the limit.
-    rc, _, err = _run(capsys, ["montecarlo", "--dt", "0.004", "--out", tmp_path / "a", "--samples", "2",
+    rc, _, err = run_cli(capsys, ["montecarlo", "--dt", "0.004", "--out", tmp_path / "a", "--samples", "2",
                                "--t-final", "0.04", "--no-progress"])  # fmt: skip
     assert rc == 2
     assert "montecarlo: error: --dt = 0.004 s is too large: beyond RK4's stability limit with these gains" in err
     assert "the largest allowed is 0.00278 s" in err and "eps_rate" not in err
-    rc, _out, err = _run(capsys, ["montecarlo", "--dt", "0.002", "--out", tmp_path / "b", "--samples", "2",
+    rc, _out, err = run_cli(capsys, ["montecarlo", "--dt", "0.002", "--out", tmp_path / "b", "--samples", "2",
                                  "--t-final", "0.04", "--no-progress"])  # fmt: skip
     assert rc == 0, err
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["dt"] == 0.002
@@ -162,7 +148,7 @@ def test_montecarlo_dt_is_judged_by_rk4_and_named(capsys, tmp_path):
 
 def test_reproduce_advises_a_dt_that_every_scenario_takes(capsys, tmp_path):
     # Before: "Use dt <= 0.005224 s" (the first scenario's limit), which a later scenario refused.
-    rc, _, err = _run(capsys, ["reproduce", "--dt", "0.01", "--t-final", "0.5", "--out", tmp_path / "r"])
+    rc, _, err = run_cli(capsys, ["reproduce", "--dt", "0.01", "--t-final", "0.5", "--out", tmp_path / "r"])
     assert rc == 2 and "in 11 of the 12 scenarios" in err
     advised = float(err.split("use dt = ")[1].split(" s")[0])
     assert advised == 0.0025 and "dt must stay <= 0.00278 s in every scenario" in err
@@ -187,18 +173,18 @@ def test_reproduce_advises_a_dt_that_every_scenario_takes(capsys, tmp_path):
 def test_seeds_beyond_what_jax_takes_are_refused_by_argparse(capsys, tmp_path, argv):
     # Before: an OverflowError inside jax.random.key, after the model was built.
     argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv]
-    rc, _, err = _run(capsys, argv)
+    rc, _, err = run_cli(capsys, argv)
     option = next(a for a in argv if a.endswith("seed"))
     assert rc == 2 and f"argument {option}: must be from 0 to 9223372036854775807, got" in err
 
 
 def test_the_largest_seed_needs_an_explicit_holdout_seed(capsys, tmp_path):
-    rc, _, err = _run(capsys, ["tune", "--robust", "2", "--seed", str(2**63 - 1), "--out", tmp_path / "o"])
+    rc, _, err = run_cli(capsys, ["tune", "--robust", "2", "--seed", str(2**63 - 1), "--out", tmp_path / "o"])
     assert rc == 2 and "leaves no default --holdout-seed (seed + 1): give --holdout-seed" in err
 
 
 def test_seed_zero_to_the_largest_runs(capsys, tmp_path):
-    rc, _, err = _run(capsys, ["montecarlo", "--seed", str(2**63 - 1), "--out", tmp_path / "m", "--samples", "2",
+    rc, _, err = run_cli(capsys, ["montecarlo", "--seed", str(2**63 - 1), "--out", tmp_path / "m", "--samples", "2",
                                "--t-final", "0.04", "--no-progress"])  # fmt: skip
     assert rc == 0, err
 
@@ -236,7 +222,7 @@ def test_a_damaged_checkpoint_is_named_with_the_fix(capsys, tune_dir, tmp_path, 
     text, message = _damaged((tune_dir / "out" / "checkpoint.json").read_text())[case]
     path = out / "checkpoint.json"
     path.write_bytes(text if isinstance(text, bytes) else text.encode())
-    rc, _, err = _run(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--resume", "--quiet"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--resume", "--quiet"])
     assert rc == 2, err
     line = err.strip().splitlines()[-1]
     assert line.startswith(f"jaxflex tune: error: {path} ") and "Traceback" not in err
@@ -251,20 +237,20 @@ def test_the_intact_checkpoint_still_resumes(capsys, tune_dir, tmp_path):
 
     out = tmp_path / "out"
     shutil.copytree(tune_dir / "out", out)
-    rc, _, err = _run(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--resume", "--quiet"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--resume", "--quiet"])
     assert rc == 0, err
 
 
 def test_tune_eps_on_a_slew_job_says_it_changes_nothing(capsys, tune_dir, tmp_path):
     # The slew structures' spaces tune k/eps already; the flag (for the paper's job) was accepted silently.
     out = tmp_path / "out"
-    rc, text, err = _run(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--quiet", "--tune-eps"])
+    rc, text, err = run_cli(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", out, "--quiet", "--tune-eps"])
     assert rc == 0, err
     assert "note: --tune-eps changes nothing here: the collocated controller's space on a step reference" in text
     tuned = json.loads((out / "summary.json").read_text())["tuned"]
     assert tuned == json.loads((tune_dir / "out" / "summary.json").read_text())["tuned"]
     # The LQR has no switching rate at all.
-    rc, text, err = _run(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", tmp_path / "lqr", "--quiet",
+    rc, text, err = run_cli(capsys, ["tune", "--config", tune_dir / "tiny.toml", "--out", tmp_path / "lqr", "--quiet",
                                   "--tune-eps", "--controller", "lqr"])  # fmt: skip
     assert rc == 0, err
     assert "note: --tune-eps changes nothing here: the lqr controller's space has no switching rate" in text
@@ -277,7 +263,7 @@ def test_tune_names_the_parameters_that_end_on_a_bound(capsys, tmp_path):
     cfg = tmp_path / "bounded.toml"
     cfg.write_text("[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.05\ndt = 1e-3\n"
                    "[tuner]\niterations = 2\nlam_max = 0.5\n[initial]\nlam = [0.5, 0.5, 0.5]\n")  # fmt: skip
-    rc, text, err = _run(capsys, ["tune", "--config", cfg, "--out", tmp_path / "o", "--quiet"])
+    rc, text, err = run_cli(capsys, ["tune", "--config", cfg, "--out", tmp_path / "o", "--quiet"])
     assert rc == 0, err
     at = json.loads((tmp_path / "o" / "summary.json").read_text())["at_bounds"]
     upper = [e for e in at if e["side"] == "upper"]
@@ -294,7 +280,7 @@ def test_tune_names_the_parameters_that_end_on_a_bound(capsys, tmp_path):
 def test_a_config_that_is_not_utf8_is_named(capsys, tmp_path, command):
     cfg = tmp_path / "latin1.toml"
     cfg.write_bytes("# r\xe9glage\n[problem]\nt_final = 0.05\n".encode("latin-1"))
-    rc, _, err = _run(capsys, [command, "--config", cfg, "--out", tmp_path / "out"])
+    rc, _, err = run_cli(capsys, [command, "--config", cfg, "--out", tmp_path / "out"])
     assert rc == 2 and "Traceback" not in err
     assert f"config {cfg} is not UTF-8 text (byte 0xe9 at offset 3)" in err
 
@@ -302,12 +288,12 @@ def test_a_config_that_is_not_utf8_is_named(capsys, tmp_path, command):
 def test_a_gains_file_that_is_not_utf8_is_named(capsys, tmp_path):
     gains = tmp_path / "gains.json"
     gains.write_bytes('{"lam": [1, 1, 1], "note": "r\xe9glage"}'.encode("latin-1"))
-    rc, _, err = _run(capsys, ["montecarlo", "--gains", gains, "--out", tmp_path / "out", "--samples", "2"])
+    rc, _, err = run_cli(capsys, ["montecarlo", "--gains", gains, "--out", tmp_path / "out", "--samples", "2"])
     assert rc == 2 and f"--gains: {str(gains)!r} is not UTF-8 text (byte 0xe9" in err
 
 
 def test_integer_options_say_what_they_expected(capsys, tmp_path):
-    rc, _, err = _run(capsys, ["montecarlo", "--samples", "abc", "--out", tmp_path / "o"])
+    rc, _, err = run_cli(capsys, ["montecarlo", "--samples", "abc", "--out", tmp_path / "o"])
     assert rc == 2 and "argument --samples: expected an integer >= 1, got 'abc'" in err
     assert "_positive_int" not in err and "invalid" not in err
 
@@ -462,7 +448,7 @@ def test_every_command_ends_with_exit_0_or_a_message_naming_the_option(capsys, t
     if command != "model":
         argv += ["--out", str(tmp / "out")]
     argv += [f"{option}={value}"] if value.startswith("-") or value == "" else [option, *value.split()]
-    rc, out, err = _run(capsys, argv)
+    rc, out, err = run_cli(capsys, argv)
     _check_outcome(rc, out, err, (option, *ALIASES.get(option, ())), argv)
     if valid:
         assert rc == 0, (argv, err[-2000:])
@@ -481,7 +467,7 @@ def test_every_config_value_is_used_or_refused_by_name(capsys, tmp_path_factory,
     cfg.write_text("".join(f"[{t}]\n" + "\n".join(body) + "\n" for t, body in lines.items()))
     argv = [command, "--config", str(cfg), "--out", str(tmp / "out")]
     argv += SWEEP_GRID if command == "sweep" else ["--quiet"]
-    rc, out, err = _run(capsys, argv)
+    rc, out, err = run_cli(capsys, argv)
     _check_outcome(rc, out, err, (key, name, f"[{table}]"), (argv, cfg.read_text()))
 
 
@@ -605,7 +591,7 @@ def test_a_hand_edited_controller_json_runs_or_is_refused_by_name_alike(capsys, 
     codes = {}
     for command, extra in (("simulate", []), ("montecarlo", ["--samples", "2", "--no-progress"])):
         argv = [command, "--controller", str(path), "--out", str(tmp / command), *extra]
-        rc, out, err = _run(capsys, argv)
+        rc, out, err = run_cli(capsys, argv)
         _check_outcome(rc, out, err, (*names, "--controller"), (case, argv))
         codes[command] = rc
     assert codes["simulate"] == codes["montecarlo"] == (0 if case in _VALID_EDITS else 2), (case, codes)
@@ -664,5 +650,5 @@ def test_every_plant_table_is_built_or_refused_naming_its_key(capsys, tmp_path_f
         body, names = f"{key} = {value}\n", (key,)
     cfg = tmp_path_factory.mktemp("rig") / "rig.toml"
     cfg.write_text("[plant]\n" + body)
-    rc, out, err = _run(capsys, ["model", "--config", str(cfg)])
+    rc, out, err = run_cli(capsys, ["model", "--config", str(cfg)])
     _check_outcome(rc, out, err, tuple(f"plant.{n}" for n in names), (case, body))

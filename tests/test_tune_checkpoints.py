@@ -15,6 +15,7 @@ import sys
 import time
 
 import pytest
+from _cli import last_line, run_cli, subprocess_env
 
 import jaxflex as jf
 import tuning
@@ -26,25 +27,6 @@ from tuning.step import TunerState
 REPO = pathlib.Path(__file__).resolve().parents[1]
 # The paper's job on a 20 ms horizon: every step compiles once and runs in milliseconds.
 TINY = "[problem]\ncontroller = 'decoupled'\nreference = 'step'\nt_final = 0.02\ndt = 1e-3\n"
-
-
-def _env() -> dict:
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "MPLBACKEND": "Agg"}
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
-    return env
-
-
-def _run(capsys, argv) -> tuple[int, str, str]:
-    try:
-        rc = main([str(a) for a in argv])
-    except SystemExit as exc:
-        rc = exc.code
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
-def _last_line(err: str) -> str:
-    return [ln for ln in err.strip().splitlines() if ln.strip()][-1]
 
 
 @pytest.fixture(scope="module")
@@ -152,14 +134,14 @@ def test_a_fresh_tune_refuses_a_folder_that_holds_a_checkpoint(capsys, tmp_path,
     # Before: a fresh tune into the folder of a longer run replaced its checkpoint without a word.
     out = tmp_path / "run"
     text = _fake_checkpoint(out)
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", out, "--quiet"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", out, "--quiet"])
     assert rc == 2 and "Traceback" not in err
-    line = _last_line(err)
+    line = last_line(err)
     assert line.startswith(f"jaxflex tune: error: --out {out} holds the checkpoint of an earlier tune")
     assert "iteration 300 of 300" in line and "--resume" in line and "--overwrite" in line
     assert (out / "checkpoint.json").read_bytes() == text
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", out, "--resume", "--overwrite"])
-    assert rc == 2 and "give one of them" in _last_line(err)
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", out, "--resume", "--overwrite"])
+    assert rc == 2 and "give one of them" in last_line(err)
 
 
 def test_tune_refuses_to_replace_a_checkpoint_without_overwrite(problem, tmp_path):
@@ -176,10 +158,10 @@ def test_a_fifo_as_checkpoint_is_refused_without_hanging(capsys, tmp_path, cfg):
     out = tmp_path / "out"
     out.mkdir()
     os.mkfifo(out / "checkpoint.json")
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", out, "--quiet"])
-    assert rc == 2 and "holds the checkpoint of an earlier tune (checkpoint.json, unreadable)" in _last_line(err)
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", out, "--quiet", "--resume"])
-    assert rc == 2 and "checkpoint.json is not a jaxflex tune checkpoint (not a regular file)" in _last_line(err)
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", out, "--quiet"])
+    assert rc == 2 and "holds the checkpoint of an earlier tune (checkpoint.json, unreadable)" in last_line(err)
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", out, "--quiet", "--resume"])
+    assert rc == 2 and "checkpoint.json is not a jaxflex tune checkpoint (not a regular file)" in last_line(err)
 
 
 # --- one run per output folder ----------------------------------------------------------------
@@ -193,9 +175,9 @@ def test_a_second_run_into_a_locked_out_is_refused_naming_the_pid(capsys, tmp_pa
     out = tmp_path / "out"
     with jf.io.lock_output_dir(out):
         assert (out / ".jaxflex.lock").read_text().strip() == str(os.getpid())
-        rc, _, err = _run(capsys, [*argv, "--out", out])
+        rc, _, err = run_cli(capsys, [*argv, "--out", out])
         assert rc == 2 and "Traceback" not in err
-        assert _last_line(err) == (
+        assert last_line(err) == (
             f"jaxflex {argv[0]}: error: --out {out} is in use by another jaxflex run (pid {os.getpid()}): "
             "wait for it to end, or give another --out"
         )
@@ -240,7 +222,7 @@ def terminated(tmp_path_factory, cfg):
     out = tmp_path_factory.mktemp("term") / "out"
     argv = [sys.executable, "-m", "jaxflex.cli", "tune", "--config", cfg, "--out", out, "--quiet",
             "--iterations", "100000"]  # fmt: skip
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=_env())
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=subprocess_env())
     try:
         deadline = time.monotonic() + 240
         while not (out / "checkpoint.json").exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -269,7 +251,7 @@ def test_sigterm_writes_the_checkpoint_exits_143_and_resumes(capsys, terminated,
     assert not (out / ".jaxflex.lock").exists()
     run = tmp_path / "out"
     shutil.copytree(out, run)
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", k + 1])
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", k + 1])
     assert rc == 0, err[-2000:]
     history = json.loads((run / "history.json").read_text())["history"]
     assert [h["iteration"] for h in history] == list(range(k + 1))
@@ -281,9 +263,9 @@ def test_resume_refuses_fewer_iterations_than_the_checkpoint_holds(capsys, termi
     run = tmp_path / "out"
     shutil.copytree(terminated[0], run)
     k = json.loads((run / "checkpoint.json").read_text())["iteration"]
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", k - 1])
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", k - 1])
     assert rc == 2
-    assert _last_line(err) == (
+    assert last_line(err) == (
         f"jaxflex tune: error: iterations = {k - 1} is below the {k} iterations of the checkpoint "
         f"{run / 'checkpoint.json'}: give at least {k} to resume it (jaxflex tune: --iterations)"
     )
@@ -295,9 +277,9 @@ def test_a_refused_resume_names_the_settings_that_differ(capsys, terminated, tmp
     shutil.copytree(terminated[0], run)
     other = tmp_path / "other.toml"
     other.write_text(TINY.replace("t_final = 0.02", "t_final = 0.03") + "[tuner]\nlearning_rate = 0.1\n")
-    rc, _, err = _run(capsys, ["tune", "--config", other, "--out", run, "--quiet", "--resume"])
+    rc, _, err = run_cli(capsys, ["tune", "--config", other, "--out", run, "--quiet", "--resume"])
     assert rc == 2
-    line = _last_line(err)
+    line = last_line(err)
     assert line.startswith(f"jaxflex tune: error: {run / 'checkpoint.json'} was written for a different problem")
     assert "settings.learning_rate: 0.3 in the checkpoint, 0.1 now" in line
     assert "t_final: 0.02 in the checkpoint, 0.03 now" in line
@@ -344,9 +326,9 @@ def test_a_checkpoint_field_of_the_wrong_type_is_named(capsys, terminated, tmp_p
     shutil.copytree(terminated[0], run)
     change, message = DAMAGED[case]
     _edit(run / "checkpoint.json", change)
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", 100000])
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", 100000])
     assert rc == 2 and "Traceback" not in err, err[-2000:]
-    line = _last_line(err)
+    line = last_line(err)
     assert line.startswith(f"jaxflex tune: error: {run / 'checkpoint.json'} is a damaged jaxflex tune checkpoint")
     assert line.endswith("delete it, or start afresh with --overwrite (tuning.tune: overwrite=True)")
     import re
@@ -363,7 +345,7 @@ def test_string_history_entries_are_refused_on_resume(capsys, terminated, tmp_pa
     lines[0] = json.dumps({"index": 0, "record": "garbage"})
     hist.write_text("".join(line + "\n" for line in lines))
     _edit(run / "checkpoint.json", lambda d: d["history"].update(bytes=hist.stat().st_size))
-    rc, _, err = _run(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", 100000])
+    rc, _, err = run_cli(capsys, ["tune", "--config", cfg, "--out", run, "--quiet", "--resume", "--iterations", 100000])
     assert rc == 2 and "Traceback" not in err
     assert '(checkpoint.history.jsonl line 1 record is a JSON string ("garbage"), expected an object' in err
 
@@ -409,7 +391,7 @@ def test_an_early_stop_is_printed_and_exits_3(stopped):
     # Before: a run that hit max_retries exited 0 with nothing printed; only history.json said "rejections".
     out, rc, _, err = stopped
     assert rc == 3
-    assert _last_line(err) == (
+    assert last_line(err) == (
         "jaxflex tune: stopped early at iteration 2 of 5: 9 steps in a row were rejected (a non-finite cost or "
         "gradient; tuner.max_retries = 8); the outputs hold the best point so far (exit 3)"
     )
